@@ -23,6 +23,7 @@ import jax
 def measure(env: str, method: str, num_envs: int, rollout_steps: int, outer_steps: int, repeats: int,
             seeds: int, reference=None) -> dict:
     import gacl_jax as gj
+    from gacl_jax.experiment import over_seeds
 
     cfg = gj.Config.preset(env, "paper", method=method, num_envs=num_envs, rollout_steps=rollout_steps,
                            num_outer_steps=outer_steps * (repeats + 1))
@@ -30,8 +31,8 @@ def measure(env: str, method: str, num_envs: int, rollout_steps: int, outer_step
     train = gj.make_train(cfg, reference=reference)
     build_s = time.perf_counter() - t0
     keys = jax.random.split(jax.random.PRNGKey(0), seeds)
-    state = jax.jit(jax.vmap(train.init))(keys)
-    run = jax.jit(jax.vmap(lambda s: train.run(s, outer_steps)), donate_argnums=0)
+    state = jax.jit(over_seeds(train.init, seeds))(keys)
+    run = jax.jit(over_seeds(lambda s: train.run(s, outer_steps), seeds), donate_argnums=0)
     t0 = time.perf_counter()
     state, metrics = run(state)
     jax.block_until_ready(state)

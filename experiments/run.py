@@ -32,6 +32,8 @@ def parse_args(argv=None):
     p.add_argument("--chunk", type=int, default=None, help="outer steps per compiled call (default: ~20 per run)")
     p.add_argument("--checkpoint-every", type=int, default=5, help="chunks between checkpoints")
     p.add_argument("--resume", default=None, metavar="DIR", help="continue the run in DIR")
+    p.add_argument("--time-limit", type=float, default=None, metavar="MINUTES",
+                   help="checkpoint and stop after the chunk that ends past this wall time (--resume continues)")
     p.add_argument("--no-eval", action="store_true", help="skip the held-out evaluation at the end")
     p.add_argument("--eval-tasks", type=int, default=200)
     return p.parse_args(argv)
@@ -43,7 +45,7 @@ def main(argv=None) -> int:
     from gacl_jax import experiment
 
     if args.resume:
-        result = experiment.resume(args.resume)
+        result = experiment.resume(args.resume, time_limit=_seconds(args.time_limit))
         out = pathlib.Path(args.resume)
         cfg = gj.Config.from_dict(experiment.load_run_config(out)["config"])
     else:
@@ -71,7 +73,7 @@ def main(argv=None) -> int:
               f"seeds={args.seeds} -> {out}", flush=True)
         result = experiment.run(cfg, out, seeds=args.seeds, seed=args.seed, chunk=chunk,
                                 checkpoint_every=args.checkpoint_every, reference=reference,
-                                reference_path=args.reference)
+                                reference_path=args.reference, time_limit=_seconds(args.time_limit))
     if not args.no_eval:
         report = gj.evaluate(cfg, result["state"], jax.random.PRNGKey(args.seed + 1), num_tasks=args.eval_tasks)
         (out / "evaluation.json").write_text(json.dumps({k: v for k, v in report.items() if k != "per_seed"}
@@ -81,6 +83,10 @@ def main(argv=None) -> int:
               + ", ".join(f"{k} {report['mean'][k]:.3f}±{report['std'][k]:.3f}" for k in sorted(report["mean"])))
     print(f"results in {out}")
     return 0
+
+
+def _seconds(minutes):
+    return None if minutes is None else 60.0 * minutes
 
 
 if __name__ == "__main__":

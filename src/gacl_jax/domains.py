@@ -51,18 +51,9 @@ class Domain:
 
         cfg = self.cfg
         if cfg.env == "nav":
-            radius = cfg.barn.robot_radius_cells
-            num_reference = self.reference.grid.shape[0]
-
             def decode(action, key):
                 grids = (action.reshape(-1, barn.GRID_SIZE, barn.GRID_SIZE) > 0).astype(jnp.uint8)
-                grids, repaired, valid = vae.repair_grids(grids, radius)
-                tasks = barn.make_tasks(grids, radius)
-                drawn = jax.tree.map(lambda r: r[jax.random.randint(key, valid.shape, 0, num_reference)],
-                                     self.reference)
-                tasks = jax.tree.map(lambda a, b: jnp.where(valid.reshape((-1,) + (1,) * (a.ndim - 1)), a, b),
-                                     tasks, drawn)
-                return tasks, {"repaired": repaired, "replaced": ~valid}
+                return vae.tasks_from_grids(cfg, grids, self.reference, key)
 
             return barn.GRID_SIZE * barn.GRID_SIZE, decode
 

@@ -23,7 +23,10 @@ DEFAULT_NUM_TASKS = 1000
 def held_out_tasks(cfg: Config, num_tasks: int = DEFAULT_NUM_TASKS, reference: Any = None) -> Any:
     """`num_tasks` tasks from the deployment generator under a reserved seed, with any task that
     also appears in `reference` (the training set T_real) removed."""
-    domain = domains.make(cfg, reference)
+    return _held_out(domains.make(cfg, reference), num_tasks)
+
+
+def _held_out(domain: domains.Domain, num_tasks: int) -> Any:
     tasks = domain.env.sample_target_tasks(jax.random.PRNGKey(domains.HELD_OUT_SEED), num_tasks)
     keep = ~_appears_in(tasks, domain.reference)
     if keep.all():
@@ -79,7 +82,7 @@ def evaluate(cfg: Config, state: Any, key: jax.Array, tasks: Any = None, num_tas
     domain = domains.make(cfg, reference)
     env = domain.env
     if tasks is None:
-        tasks = held_out_tasks(cfg, num_tasks, domain.reference)
+        tasks = _held_out(domain, num_tasks)
     network = networks.make_network(cfg.student, env.action_size)
     episode_length = env.config.episode_length
     student = state.student

@@ -14,6 +14,7 @@ import csv
 import json
 import math
 import pathlib
+import sys
 import time
 from typing import Any
 
@@ -54,21 +55,24 @@ def load_run_config(out_dir: str | pathlib.Path) -> dict:
 
 def run(cfg: Config, out_dir: str | pathlib.Path, seeds: int = 1, seed: int = 0, chunk: int = 10,
         checkpoint_every: int = 1, reference: Any = None, reference_path: str | None = None,
-        progress: bool = True, tensorboard: bool = True, stop_after_chunks: int | None = None) -> dict:
+        progress: bool = True, tensorboard: bool = True, stop_after_chunks: int | None = None,
+        time_limit: float | None = None) -> dict:
     """Train `cfg` for `seeds` seeds into `out_dir`; returns {'state', 'metrics_file', 'steps'}.
 
     stop_after_chunks: stop early after that many chunks (as if killed; `resume` continues).
+    time_limit: seconds; after the first chunk that ends past it, checkpoint and stop (`resume`
+    continues).
     """
     out = pathlib.Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     save_run_config(out, cfg, seeds, seed, chunk, checkpoint_every, reference_path)
     (out / METRICS_FILE).unlink(missing_ok=True)
     return _loop(cfg, out, seeds, seed, chunk, checkpoint_every, reference, progress, tensorboard,
-                 start_state=None, stop_after_chunks=stop_after_chunks)
+                 start_state=None, stop_after_chunks=stop_after_chunks, time_limit=time_limit)
 
 
 def resume(out_dir: str | pathlib.Path, reference: Any = None, progress: bool = True, tensorboard: bool = True,
-           stop_after_chunks: int | None = None) -> dict:
+           stop_after_chunks: int | None = None, time_limit: float | None = None) -> dict:
     """Continue the run in `out_dir` from its newest checkpoint (metrics past it are dropped)."""
     out = pathlib.Path(out_dir)
     record = load_run_config(out)
@@ -78,14 +82,16 @@ def resume(out_dir: str | pathlib.Path, reference: Any = None, progress: bool = 
 
         reference = load_reference(record["reference"])
     return _loop(cfg, out, record["seeds"], record["seed"], record["chunk"], record["checkpoint_every"], reference,
-                 progress, tensorboard, start_state="resume", stop_after_chunks=stop_after_chunks)
+                 progress, tensorboard, start_state="resume", stop_after_chunks=stop_after_chunks,
+                 time_limit=time_limit)
 
 
 def _loop(cfg, out, seeds, seed, chunk, checkpoint_every, reference, progress, tensorboard, start_state,
-          stop_after_chunks):
+          stop_after_chunks, time_limit):
+    started = time.perf_counter()
     train = make_train(cfg, reference=reference, verbose=progress)
     keys = jax.random.split(jax.random.PRNGKey(seed), seeds)
-    state = jax.jit(_over_seeds(train.init, seeds))(keys)
+    state = jax.jit(over_seeds(train.init, seeds))(keys)
     done = 0
     if start_state == "resume":
         state, meta = checkpoint.restore(out / CHECKPOINT_DIR, state)
@@ -96,7 +102,7 @@ def _loop(cfg, out, seeds, seed, chunk, checkpoint_every, reference, progress, t
 
     def run_steps(s, n):
         if n not in run_chunk:
-            run_chunk[n] = jax.jit(_over_seeds(lambda st: train.run(st, n), seeds), donate_argnums=0)
+            run_chunk[n] = jax.jit(over_seeds(lambda st: train.run(st, n), seeds), donate_argnums=0)
         return run_chunk[n](s)
 
     writer = _tensorboard(out) if tensorboard else None
@@ -122,10 +128,15 @@ def _loop(cfg, out, seeds, seed, chunk, checkpoint_every, reference, progress, t
         if bar is not None:
             bar.update(n)
             bar.set_postfix_str(_summary(metrics, sps))
-        if chunks_done % checkpoint_every == 0 or done == total:
+        out_of_time = time_limit is not None and time.perf_counter() - started >= time_limit
+        if chunks_done % checkpoint_every == 0 or done == total or out_of_time:
             meta = {"step": done, "config": cfg.to_dict(), "version": gacl_jax.__version__}
             checkpoint.save(out / CHECKPOINT_DIR, done, state, meta)
             checkpoint.save(out / POLICY_DIR, done, state.student, meta)
+        if out_of_time:
+            print(f"time limit of {time_limit:.0f} s reached after {done} outer steps; checkpointed, "
+                  f"continue with --resume {out}", flush=True)
+            break
         if stop_after_chunks is not None and chunks_done >= stop_after_chunks:
             break
     if bar is not None:
@@ -135,7 +146,7 @@ def _loop(cfg, out, seeds, seed, chunk, checkpoint_every, reference, progress, t
     return {"state": state, "metrics_file": out / METRICS_FILE, "steps": done}
 
 
-def _over_seeds(fn, seeds: int):
+def over_seeds(fn, seeds: int):
     """fn over a leading seed axis: `jax.vmap` for several seeds; for one seed the plain function
     with the axis added (same numbers, and it avoids a hang of vmapped runs seen on the CPU)."""
     if seeds > 1:
@@ -164,9 +175,28 @@ def _raise_nonfinite(metrics: dict, done: int, out: pathlib.Path):
 
 
 def _progress_bar(total: int, initial: int):
+    """A tqdm bar on a terminal; one line per chunk in a log (stderr not a terminal)."""
+    if not sys.stderr.isatty():
+        return _ChunkLines(total, initial)
     from tqdm.auto import tqdm
 
     return tqdm(total=total, initial=initial, unit="outer step", dynamic_ncols=True)
+
+
+class _ChunkLines:
+    """tqdm's update / set_postfix_str / close as one printed line per chunk."""
+
+    def __init__(self, total: int, initial: int):
+        self.total, self.n, self.started = total, initial, time.perf_counter()
+
+    def update(self, n: int) -> None:
+        self.n += n
+
+    def set_postfix_str(self, text: str) -> None:
+        print(f"outer step {self.n}/{self.total} [{time.perf_counter() - self.started:.0f} s] {text}", flush=True)
+
+    def close(self) -> None:
+        pass
 
 
 def _append_metrics(path: pathlib.Path, metrics: dict, start: int) -> None:

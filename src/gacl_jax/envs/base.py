@@ -10,6 +10,7 @@ from __future__ import annotations
 from typing import Any, Protocol
 
 import jax
+import numpy as np
 from flax import struct
 
 
@@ -54,3 +55,26 @@ class Env(Protocol):
     def step(self, state: State, action: jax.Array) -> State: ...
 
     def sample_target_tasks(self, key: jax.Array, n: int) -> Any: ...
+
+
+def render_poses(model, qpos: np.ndarray, height: int, width: int, camera=None) -> np.ndarray:
+    """Frames uint8 [T, height, width, 3] of a C MuJoCo `model` posed at each row of qpos
+    [T, nq] (offscreen: needs MUJOCO_GL=egl or osmesa). The renderer is closed here, since its
+    destructor errors at interpreter exit."""
+    import mujoco
+
+    data = mujoco.MjData(model)
+    renderer = mujoco.Renderer(model, height=height, width=width)
+    try:
+        frames = []
+        for q in qpos:
+            data.qpos[:] = q
+            mujoco.mj_forward(model, data)
+            if camera is None:
+                renderer.update_scene(data)
+            else:
+                renderer.update_scene(data, camera=camera)
+            frames.append(renderer.render().copy())
+    finally:
+        renderer.close()
+    return np.stack(frames).astype(np.uint8)

@@ -65,7 +65,7 @@ from mujoco import mjx
 
 from gacl_jax import validation as v
 from gacl_jax.envs import lidar
-from gacl_jax.envs.base import State
+from gacl_jax.envs.base import State, render_poses
 from gacl_jax.tasks import barn
 
 ASSET = pathlib.Path(__file__).parent / "assets" / "nav_jackal.xml"
@@ -400,18 +400,7 @@ class NavEnv:
             camera = mujoco.MjvCamera()
             camera.lookat[:] = (0.5 * (self.layout.wall_end + barn.GRID_SIZE * barn.CELL_SIZE) + 1.0, 2.25, 0.0)
             camera.distance, camera.elevation, camera.azimuth = 11.0, -65.0, 90.0
-        mj_data = mujoco.MjData(model)
-        renderer = mujoco.Renderer(model, height=height, width=width)
-        try:
-            frames = []
-            for q in qpos:
-                mj_data.qpos[:] = q
-                mujoco.mj_forward(model, mj_data)
-                renderer.update_scene(mj_data, camera=camera)
-                frames.append(renderer.render().copy())
-        finally:
-            renderer.close()
-        return np.stack(frames).astype(np.uint8)
+        return render_poses(model, qpos, height, width, camera)
 
 
 def _build_model(layout: _Layout, timestep: float) -> mujoco.MjModel:

@@ -51,7 +51,7 @@ from brax import math as bmath
 from mujoco import mjx
 
 from gacl_jax import validation as v
-from gacl_jax.envs.base import State
+from gacl_jax.envs.base import State, render_poses
 from gacl_jax.tasks import terrain
 from gacl_jax.tasks.terrain import TerrainConfig, TerrainTask
 
@@ -334,15 +334,4 @@ class QuadrupedEnv:
         qpos = qpos.reshape(-1, self.mj_model.nq)
         model = build_mj_model(self.terrain_config)
         model.hfield_data[:] = np.asarray(hfield_elevations(task, self.terrain_config))
-        data = mujoco.MjData(model)
-        renderer = mujoco.Renderer(model, height=height, width=width)
-        try:
-            frames = []
-            for q in qpos:
-                data.qpos[:] = q
-                mujoco.mj_forward(model, data)
-                renderer.update_scene(data, camera=camera)
-                frames.append(renderer.render())
-        finally:
-            renderer.close()
-        return np.stack(frames)
+        return render_poses(model, qpos, height, width, camera)

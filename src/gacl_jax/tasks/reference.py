@@ -27,6 +27,17 @@ def generated_reference(key: jax.Array, n: int, config: barn.BarnConfig = barn.B
     return barn.generate(key, n, config)
 
 
+def _read_npz(path: pathlib.Path) -> dict[str, np.ndarray]:
+    """All arrays of the .npz at `path`; TaskError when it is missing or unreadable."""
+    if not path.is_file():
+        raise v.TaskError(f"reference file not found: {path}")
+    try:
+        with np.load(path, allow_pickle=False) as f:
+            return {name: f[name] for name in f.files}
+    except (OSError, ValueError, zipfile.BadZipFile) as e:
+        raise v.TaskError(f"{path}: cannot be read as an .npz file ({e})") from e
+
+
 def load_reference(path, *, drop_unsolvable: bool = False,
                    robot_radius: int = barn.BarnConfig().robot_radius_cells) -> barn.NavTask:
     """The navigation reference set in the .npz at `path` -> NavTask [n].
@@ -39,13 +50,7 @@ def load_reference(path, *, drop_unsolvable: bool = False,
     dropped with a warning that lists them.
     """
     path = pathlib.Path(path)
-    if not path.is_file():
-        raise v.TaskError(f"reference file not found: {path}")
-    try:
-        with np.load(path, allow_pickle=False) as f:
-            arrays = {name: f[name] for name in f.files}
-    except (OSError, ValueError, zipfile.BadZipFile) as e:
-        raise v.TaskError(f"{path}: cannot be read as an .npz file ({e})") from e
+    arrays = _read_npz(path)
     if "grids" not in arrays:
         raise v.TaskError(f"{path}: missing key 'grids' (the file has {sorted(arrays)})")
     try:
@@ -129,13 +134,7 @@ def load_terrain_reference(path, config=None):
 
     config = terrain.TerrainConfig() if config is None else config
     path = pathlib.Path(path)
-    if not path.is_file():
-        raise v.TaskError(f"reference file not found: {path}")
-    try:
-        with np.load(path, allow_pickle=False) as f:
-            arrays = {name: f[name] for name in f.files}
-    except (OSError, ValueError, zipfile.BadZipFile) as e:
-        raise v.TaskError(f"{path}: cannot be read as an .npz file ({e})") from e
+    arrays = _read_npz(path)
     missing = [k for k in ("floor", "ceiling") if k not in arrays]
     if missing:
         raise v.TaskError(f"{path}: missing key(s) {missing} (the file has {sorted(arrays)})")

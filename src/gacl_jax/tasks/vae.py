@@ -435,9 +435,16 @@ def _decode(cfg, params, z, reference, key):
     out = _decode_raw(cfg, params, jnp.nan_to_num(z, nan=0.0, posinf=1e6, neginf=-1e6))
     if cfg.env == "quadruped":
         return tasks_from_heights(cfg, out)
-    radius = cfg.barn.robot_radius_cells
     obstacle = jax.nn.sigmoid(out[..., 0]) > cfg.vae.threshold
-    grids, repaired, valid = repair_grids(obstacle.astype(jnp.uint8), radius)
+    return tasks_from_grids(cfg, obstacle.astype(jnp.uint8), reference, key)
+
+
+def tasks_from_grids(cfg, grids, reference=None, key=None):
+    """Occupancy grids uint8 [n, 30, 30] -> (valid NavTask [n], stats): `repair_grids`, then a
+    map still unsolvable is replaced by a task of `reference` drawn with `key` (or by the open
+    field when no reference is given). stats: 'repaired', 'replaced' bool [n]. Jittable."""
+    radius = cfg.barn.robot_radius_cells
+    grids, repaired, valid = repair_grids(grids, radius)
     stats = {"repaired": repaired, "replaced": ~valid}
     if reference is None:
         open_field = clear_start_goal(jnp.zeros_like(grids[0]), radius)
