@@ -23,7 +23,7 @@ from gacl_jax.tasks.vae import VAEConfig
 
 ENVS = ("nav", "quadruped")
 METHODS = ("gacl", "gacl_no_grounding", "gacl_no_task", "gacl_no_performance", "clutr", "paired", "base",
-           "manual", "dr")
+           "manual", "dr", "plr", "accel", "gacl_plr")
 PRESETS = ("tiny", "quick", "session", "paper")
 
 

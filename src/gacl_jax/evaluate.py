@@ -49,15 +49,16 @@ def _task_bytes(tasks: Any) -> list[bytes]:
 
 
 def run_episodes(env, act_fn, tasks: Any, key: jax.Array, episode_length: int) -> dict:
-    """One episode per task (leading axis [n]); returns the env's episode metrics [n] of the
-    first episode each env finishes (the time limit guarantees one)."""
+    """One episode per task (leading axis [n]) with actions `act_fn(states [n], key) -> [n, A]`;
+    returns the env's episode metrics [n] of the first episode each env finishes (the time
+    limit guarantees one)."""
     n = jax.tree.leaves(tasks)[0].shape[0]
     k_reset, k_act = jax.random.split(key)
     state = jax.vmap(env.reset)(jax.random.split(k_reset, n), tasks)
 
     def step(carry, step_key):
         state, finished, recorded = carry
-        state = jax.vmap(env.step)(state, act_fn(state.obs, step_key))
+        state = jax.vmap(env.step)(state, act_fn(state, step_key))
         first_end = (state.done > 0) & ~finished
         recorded = jax.tree.map(lambda r, m: jnp.where(first_end, m, r), recorded, state.metrics)
         return (state, finished | first_end, recorded), None
@@ -69,14 +70,30 @@ def run_episodes(env, act_fn, tasks: Any, key: jax.Array, episode_length: int) -
     return recorded
 
 
+def _summarise(m: dict) -> dict:
+    """Episode metrics [n] -> their means; steps_success is the mean length of the successes."""
+    success = m["success"]
+    summary = {name: jnp.mean(x) for name, x in m.items()}
+    summary["steps_success"] = jnp.sum(m["length"] * success) / jnp.maximum(jnp.sum(success), 1.0)
+    return summary
+
+
 def evaluate(cfg: Config, state: Any, key: jax.Array, tasks: Any = None, num_tasks: int = DEFAULT_NUM_TASKS,
              reference: Any = None) -> dict:
     """The paper's metrics of the student in `state` (a TrainState, with or without a leading
     seed axis) on `tasks` (default: `held_out_tasks`).
 
-    Returns {'per_seed': {metric: [seeds]}, 'mean': {metric: float}, 'std': {metric: float},
-    'num_tasks': int}. `steps_success` is the mean episode length of the successful episodes.
+    Returns `report(per_seed)`: {'per_seed': {metric: [seeds]}, 'mean', 'std', 'iqm', 'ci95'
+    (each {metric: ...}), 'num_tasks'}.
     """
+    return evaluate_student(cfg, state.student, key, seed_axis=np.ndim(state.step) == 1, tasks=tasks,
+                            num_tasks=num_tasks, reference=reference)
+
+
+def evaluate_student(cfg: Config, student: Any, key: jax.Array, seed_axis: bool, tasks: Any = None,
+                     num_tasks: int = DEFAULT_NUM_TASKS, reference: Any = None) -> dict:
+    """`evaluate` for the student's agent state alone (`seed_axis`: it has a leading seed axis),
+    as `experiment.load_agents` returns it from a run folder."""
     from gacl_jax.train import raw_key
 
     domain = domains.make(cfg, reference)
@@ -85,28 +102,59 @@ def evaluate(cfg: Config, state: Any, key: jax.Array, tasks: Any = None, num_tas
         tasks = _held_out(domain, num_tasks)
     network = networks.make_network(cfg.student, env.action_size)
     episode_length = env.config.episode_length
-    student = state.student
-    seeded = np.ndim(state.step) == 1
 
     def one_seed(agent_state, k):
-        def act_fn(obs, _):
-            return ppo.act(cfg.student, network, agent_state, obs, k, deterministic=True)[0]
+        def act_fn(states, _):
+            return ppo.act(cfg.student, network, agent_state, states.obs, k, deterministic=True)[0]
 
-        m = run_episodes(env, act_fn, tasks, k, episode_length)
-        success = m["success"]
-        summary = {name: jnp.mean(x) for name, x in m.items()}
-        summary["steps_success"] = jnp.sum(m["length"] * success) / jnp.maximum(jnp.sum(success), 1.0)
-        return summary
+        return _summarise(run_episodes(env, act_fn, tasks, k, episode_length))
 
     key = raw_key(key)
-    if seeded and np.shape(state.step)[0] > 1:
-        summary = jax.jit(jax.vmap(one_seed))(student, jax.random.split(key, np.shape(state.step)[0]))
-    elif seeded:
-        summary = jax.tree.map(lambda x: x[None], jax.jit(one_seed)(jax.tree.map(lambda x: x[0], student), key))
+    seeds = jax.tree.leaves(student)[0].shape[0] if seed_axis else 1
+    if seeds > 1:
+        summary = jax.jit(jax.vmap(one_seed))(student, jax.random.split(key, seeds))
     else:
-        summary = jax.tree.map(lambda x: x[None], jax.jit(one_seed)(student, key))
-    per_seed = {k: np.asarray(v) for k, v in summary.items()}
-    return {"per_seed": per_seed,
-            "mean": {k: float(v.mean()) for k, v in per_seed.items()},
-            "std": {k: float(v.std()) for k, v in per_seed.items()},
-            "num_tasks": int(jax.tree.leaves(tasks)[0].shape[0])}
+        agent = jax.tree.map(lambda x: x[0], student) if seed_axis else student
+        summary = jax.tree.map(lambda x: x[None], jax.jit(one_seed)(agent, key))
+    return report({k: np.asarray(v) for k, v in summary.items()}, int(jax.tree.leaves(tasks)[0].shape[0]))
+
+
+def evaluate_controller(cfg: Config, name: str, key: jax.Array, tasks: Any = None,
+                        num_tasks: int = DEFAULT_NUM_TASKS, reference: Any = None) -> dict:
+    """The metrics of a navigation controller that needs no learning (`gacl_jax.controllers`:
+    straight_line, path_follower) on `tasks` (default: `held_out_tasks`); a `report` of one
+    "seed"."""
+    from gacl_jax import controllers
+    from gacl_jax.train import raw_key
+
+    if cfg.env != "nav":
+        raise ValueError(f"controllers exist for the navigation env only, got env={cfg.env!r}")
+    domain = domains.make(cfg, reference)
+    if tasks is None:
+        tasks = _held_out(domain, num_tasks)
+    act = controllers.make(name, domain.env)
+    summary = jax.jit(lambda k: _summarise(run_episodes(domain.env, act, tasks, k,
+                                                        domain.env.config.episode_length)))(raw_key(key))
+    return report({k: np.asarray(v)[None] for k, v in summary.items()}, int(jax.tree.leaves(tasks)[0].shape[0]))
+
+
+def report(per_seed: dict, num_tasks: int, resamples: int = 2000) -> dict:
+    """Per-seed metrics {name: [seeds]} -> mean, std, interquartile mean (the middle 50 % of
+    seeds, as rliable reports) and a 95 % percentile bootstrap interval of the mean over seeds."""
+    rng = np.random.default_rng(0)
+    out = {"per_seed": per_seed, "mean": {}, "std": {}, "iqm": {}, "ci95": {}, "num_tasks": num_tasks}
+    for name, values in per_seed.items():
+        x = np.asarray(values, np.float64)
+        means = x[rng.integers(0, len(x), (resamples, len(x)))].mean(1)
+        out["mean"][name] = float(x.mean())
+        out["std"][name] = float(x.std())
+        out["iqm"][name] = float(_interquartile_mean(x))
+        out["ci95"][name] = [float(np.percentile(means, 2.5)), float(np.percentile(means, 97.5))]
+    return out
+
+
+def _interquartile_mean(x: np.ndarray) -> float:
+    """Mean of the sorted values with int(n / 4) cut from each end (scipy's trim_mean(x, 0.25))."""
+    x = np.sort(x)
+    cut = int(0.25 * len(x))
+    return x[cut:len(x) - cut].mean()

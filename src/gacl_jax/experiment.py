@@ -270,10 +270,9 @@ def _write_tensorboard(writer, metrics: dict, start: int) -> None:
                 writer.add_scalar(k, float(x), start + i + 1)
 
 
-def load_policy(out_dir: str | pathlib.Path, seed: int = 0, deterministic: bool = True):
-    """A jittable `policy(obs [..., obs_size]) -> action [..., action_size]` (in [-1, 1]) from the
-    newest checkpoint of the run in `out_dir`, for seed index `seed`; the mean action unless
-    `deterministic=False` (then `policy(obs, key)` samples)."""
+def load_agents(out_dir: str | pathlib.Path) -> tuple[Config, Any]:
+    """(config, student agent states with a leading seed axis) from the newest policy
+    checkpoint of the run in `out_dir`."""
     from gacl_jax import domains
     from gacl_jax.agents import networks, ppo
 
@@ -285,9 +284,22 @@ def load_policy(out_dir: str | pathlib.Path, seed: int = 0, deterministic: bool 
     keys = jax.random.split(jax.random.PRNGKey(0), record["seeds"])
     template = jax.vmap(lambda k: ppo.init_agent(cfg.student, network, k, env.observation_size))(keys)
     agents, _ = checkpoint.restore(out / POLICY_DIR, template)
-    if not 0 <= seed < record["seeds"]:
-        raise ValueError(f"seed must be in [0, {record['seeds']}), got {seed}")
+    return cfg, agents
+
+
+def load_policy(out_dir: str | pathlib.Path, seed: int = 0, deterministic: bool = True):
+    """A jittable `policy(obs [..., obs_size]) -> action [..., action_size]` (in [-1, 1]) from the
+    newest checkpoint of the run in `out_dir`, for seed index `seed`; the mean action unless
+    `deterministic=False` (then `policy(obs, key)` samples)."""
+    from gacl_jax import domains
+    from gacl_jax.agents import networks, ppo
+
+    cfg, agents = load_agents(out_dir)
+    seeds = jax.tree.leaves(agents)[0].shape[0]
+    if not 0 <= seed < seeds:
+        raise ValueError(f"seed must be in [0, {seeds}), got {seed}")
     agent = jax.tree.map(lambda x: x[seed], agents)
+    network = networks.make_network(cfg.student, domains.make_env(cfg).action_size)
 
     if deterministic:
         def policy(obs):

@@ -121,11 +121,15 @@ def make_train(cfg: Config, reference: Any = None, vae_params: Any = None, verbo
         key, k_prop, k_reset, k_roll_s, k_roll_a, k_upd_s, k_upd_a, k_obs = jax.random.split(ts.key, 8)
         tasks, proposal = curriculum.propose(ts.curriculum, k_prop)
         first = jax.vmap(env.reset)(jax.random.split(k_reset, num_slots), tasks)
+        # Robust PLR (curriculum/plr.py): a proposal's `student_mask` (bool [S]) names the slots
+        # the agents' policies learn from; the other slots are only scored.
+        slot_mask = getattr(proposal, "student_mask", None)
+        policy_mask = None if slot_mask is None else jnp.broadcast_to(slot_mask, (num_steps, num_slots))
 
         _, tr_s, last_s = ppo.rollout(cfg.student, network, ts.student, env, first, k_roll_s, num_steps)
         ep_s = episodes_of(tr_s)
         scores_s = regret.agent_scores(tr_s, last_s, cfg.student.gamma, cfg.student.gae_lambda)
-        student, m_s = ppo.update(cfg.student, network, ts.student, tr_s, last_s, k_upd_s)
+        student, m_s = ppo.update(cfg.student, network, ts.student, tr_s, last_s, k_upd_s, policy_mask=policy_mask)
         metrics = episode_means(ep_s, "student")
         metrics.update({f"student/{k}": v for k, v in m_s.items()})
         nonfinite = jnp.maximum(ts.nonfinite, m_s["nonfinite"])
@@ -135,7 +139,8 @@ def make_train(cfg: Config, reference: Any = None, vae_params: Any = None, verbo
             _, tr_a, last_a = ppo.rollout(cfg.student, network, ts.antagonist, env, first, k_roll_a, num_steps)
             ep_a = episodes_of(tr_a)
             scores_a = regret.agent_scores(tr_a, last_a, cfg.student.gamma, cfg.student.gae_lambda)
-            antagonist, m_a = ppo.update(cfg.student, network, ts.antagonist, tr_a, last_a, k_upd_a)
+            antagonist, m_a = ppo.update(cfg.student, network, ts.antagonist, tr_a, last_a, k_upd_a,
+                                          policy_mask=policy_mask)
             metrics.update(episode_means(ep_a, "antagonist"))
             metrics.update({f"antagonist/{k}": v for k, v in m_a.items()})
             nonfinite = jnp.maximum(nonfinite, m_a["nonfinite"])

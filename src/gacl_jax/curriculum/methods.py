@@ -18,6 +18,8 @@ Methods (`Config.method`):
 - base: reference tasks uniformly. manual: reference tasks sorted by difficulty, the pool
   growing in equal stages. dr: the deployment generator (an oracle: it samples the evaluation
   distribution).
+- plr, accel, gacl_plr: a prioritised level buffer over the VAE's latent space (robust PLR,
+  ACCEL's edits, GACL's teacher proposing the new levels), see curriculum/plr.py.
 """
 from __future__ import annotations
 
@@ -219,10 +221,25 @@ def vae_cache_dir() -> pathlib.Path:
     return pathlib.Path(os.environ.get("GACL_JAX_VAE_CACHE", pathlib.Path.home() / ".cache" / "gacl_jax" / "vae"))
 
 
+def task_vae(cfg, reference: Any, vae_params=None, verbose: bool = False) -> tuple[Callable, jax.Array]:
+    """(decode(z [S, L], key) -> (tasks [S], stats), reference latents [N, L] (encoded means))
+    of the frozen task VAE `vae_params`, pretrained here on `reference` when None."""
+    from gacl_jax.tasks import vae
+
+    if vae_params is None:
+        vae_params = vae.pretrained_vae(cfg, reference, jax.random.PRNGKey(VAE_SEED), cache_dir=vae_cache_dir(),
+                                        verbose=verbose)
+    latents, _ = vae.encode(cfg, vae_params, reference)
+
+    def decode(z, key):
+        return vae.decode(cfg, vae_params, z, reference=reference, key=key)
+
+    return decode, latents
+
+
 def make_curriculum(cfg, domain, vae_params=None, verbose: bool = False) -> Curriculum:
     """The curriculum of `cfg.method` over `domain` (see the module docstring)."""
-    from gacl_jax.curriculum import regret
-    from gacl_jax.tasks import vae
+    from gacl_jax.curriculum import plr, regret
 
     num_slots, reference = cfg.num_envs, domain.reference
     if cfg.method == "base":
@@ -236,12 +253,8 @@ def make_curriculum(cfg, domain, vae_params=None, verbose: bool = False) -> Curr
     if cfg.method == "paired":
         action_dim, decode = domain.direct_writer()
         return TeacherCurriculum(cfg, decode, reference, jnp.zeros((1, action_dim)), num_slots, action_dim, regret_fn)
-    if vae_params is None:
-        vae_params = vae.pretrained_vae(cfg, reference, jax.random.PRNGKey(VAE_SEED), cache_dir=vae_cache_dir(),
-                                        verbose=verbose)
-    latents, _ = vae.encode(cfg, vae_params, reference)
-
-    def decode(z, key):
-        return vae.decode(cfg, vae_params, z, reference=reference, key=key)
-
+    if cfg.method in plr.METHODS:
+        latent_space = task_vae(cfg, reference, vae_params, verbose) if plr.needs_vae(cfg) else None
+        return plr.make_plr_curriculum(cfg, reference, num_slots, latent_space, regret_fn)
+    decode, latents = task_vae(cfg, reference, vae_params, verbose)
     return TeacherCurriculum(cfg, decode, reference, latents, num_slots, cfg.vae.latent_dim, regret_fn)

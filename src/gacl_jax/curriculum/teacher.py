@@ -50,6 +50,12 @@ class CurriculumConfig:
         not the teacher's action); the critic still learns from them.
     adaptive_epsilon: adapt epsilon by `adapt_epsilon`'s rule, epsilon_rate per outer step,
         within [epsilon_min, epsilon_max].
+    plr_*, accel_*: the level buffer of plr, accel and gacl_plr (curriculum/plr.py documents
+        each and its default): plr_capacity levels, replay probability plr_replay_prob once
+        plr_min_fill of the buffer is filled, rank temperature plr_temperature (beta), staleness
+        weight plr_staleness (rho), score plr_score ("pvl" or "max_mc"), plr_robust (the
+        student learns only from replayed levels), plr_deduplicate, plr_new_levels ("prior" or
+        "reference"), accel_edit_std (ACCEL's Gaussian edit step in latent space).
     """
 
     epsilon: float = 0.25
@@ -64,6 +70,16 @@ class CurriculumConfig:
     epsilon_min: float = 0.05
     epsilon_max: float = 0.75
     epsilon_rate: float = 0.01
+    plr_capacity: int = 256
+    plr_replay_prob: float = 0.5
+    plr_min_fill: float = 0.5
+    plr_temperature: float = 0.3
+    plr_staleness: float = 0.3
+    plr_score: str = "pvl"
+    plr_robust: bool = True
+    plr_deduplicate: bool = True
+    plr_new_levels: str = "prior"
+    accel_edit_std: float = 0.1
 
     def __post_init__(self):
         v.in_range("curriculum.epsilon", self.epsilon, 0.0, 1.0)
@@ -83,6 +99,16 @@ class CurriculumConfig:
         v.positive("curriculum.epsilon_rate", self.epsilon_rate)
         if self.adaptive_epsilon:
             v.in_range("curriculum.epsilon", self.epsilon, self.epsilon_min, self.epsilon_max)
+        v.positive("curriculum.plr_capacity", self.plr_capacity, integer=True)
+        for name in ("plr_replay_prob", "plr_min_fill", "plr_staleness"):
+            v.in_range(f"curriculum.{name}", getattr(self, name), 0.0, 1.0)
+        v.positive("curriculum.plr_temperature", self.plr_temperature)
+        v.one_of("curriculum.plr_score", self.plr_score, ("pvl", "max_mc"))
+        for name in ("plr_robust", "plr_deduplicate"):
+            v.require(isinstance(getattr(self, name), bool), f"curriculum.{name}",
+                      f"must be a bool, got {getattr(self, name)!r}")
+        v.one_of("curriculum.plr_new_levels", self.plr_new_levels, ("prior", "reference"))
+        v.positive("curriculum.accel_edit_std", self.accel_edit_std)
 
 
 # ---- which method: traced switches ------------------------------------------------------------

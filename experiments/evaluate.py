@@ -1,0 +1,126 @@
+"""Evaluate trained runs (and, for navigation, the controllers that need no learning) on the
+same held-out tasks, with the paper's metrics per seed and over seeds.
+
+    python experiments/evaluate.py runs/nav-gacl-1 runs/nav-base-1 --tasks 1000 --controllers
+    python experiments/evaluate.py runs/ --maps ../shared/data/barn/barn_train.npz --json eval.json
+
+Each positional argument is a run folder (it holds config.json) or a folder of run folders. The
+tasks: `--tasks N` held-out tasks of the deployment generator (reserved seed, disjoint from
+each run's reference set), or the maps of `--maps FILE.npz` (BARN format; navigation). Prints a
+markdown table per metric set: mean +- std over seeds, the 95 % bootstrap interval of the mean
+and the interquartile mean; `--json` writes every number, `--csv` one row per run and seed.
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import pathlib
+import sys
+
+import jax
+
+NAV_METRICS = ("success", "progress", "steps_success", "return", "speed", "collision", "timeout")
+QUADRUPED_METRICS = ("success", "distance", "footstep_efficiency", "return")
+
+
+def run_folders(paths: list[str]) -> list[pathlib.Path]:
+    """The run folders named by `paths` (a run folder, or a folder whose children are runs)."""
+    from gacl_jax.experiment import CONFIG_FILE
+
+    found = []
+    for path in map(pathlib.Path, paths):
+        if (path / CONFIG_FILE).exists():
+            found.append(path)
+        elif path.is_dir():
+            children = sorted(p for p in path.iterdir() if (p / CONFIG_FILE).exists())
+            if not children:
+                raise SystemExit(f"{path}: neither a run folder nor a folder of runs (no {CONFIG_FILE})")
+            found.extend(children)
+        else:
+            raise SystemExit(f"{path}: no such folder")
+    return found
+
+
+def table(rows: dict[str, dict], metrics: tuple[str, ...]) -> str:
+    """Markdown: one row per evaluated policy, `mean ± std [ci95] iqm` per metric."""
+    lines = ["| policy | seeds | " + " | ".join(metrics) + " |", "| --- | --- |" + " --- |" * len(metrics)]
+    for name, r in rows.items():
+        seeds = len(next(iter(r["per_seed"].values())))
+        cells = []
+        for m in metrics:
+            if m not in r["mean"]:
+                cells.append("-")
+                continue
+            lo, hi = r["ci95"][m]
+            cells.append(f"{r['mean'][m]:.3f} ± {r['std'][m]:.3f} [{lo:.3f}, {hi:.3f}] iqm {r['iqm'][m]:.3f}")
+        lines.append(f"| {name} | {seeds} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("runs", nargs="*", help="run folders, or folders of runs")
+    p.add_argument("--env", choices=("nav", "quadruped"), default=None,
+                   help="env when no run is given (controllers only); else taken from the runs")
+    p.add_argument("--tasks", type=int, default=1000, help="held-out generated tasks")
+    p.add_argument("--maps", default=None, help=".npz of maps to evaluate on instead (BARN format)")
+    p.add_argument("--controllers", action="store_true", help="navigation: also straight_line and path_follower")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--json", default=None)
+    p.add_argument("--csv", default=None)
+    args = p.parse_args(argv)
+
+    import gacl_jax as gj
+    from gacl_jax import evaluate as ev
+    from gacl_jax import experiment
+    from gacl_jax.controllers import CONTROLLERS
+
+    folders = run_folders(args.runs)
+    loaded = {str(f): experiment.load_agents(f) for f in folders}
+    envs = {cfg.env for cfg, _ in loaded.values()} | ({args.env} if args.env else set())
+    if len(envs) != 1:
+        raise SystemExit(f"evaluate one env at a time, got {sorted(envs) or 'none (pass --env or runs)'}")
+    env_name = envs.pop()
+    base_cfg = next(iter(loaded.values()))[0] if loaded else gj.Config.preset(env_name, "tiny")
+    tasks = None
+    if args.maps:
+        from gacl_jax.tasks.reference import load_reference
+
+        tasks = load_reference(args.maps)
+    else:
+        tasks = ev.held_out_tasks(base_cfg, args.tasks)
+    num_tasks = jax.tree.leaves(tasks)[0].shape[0]
+    print(f"{env_name}: {num_tasks} tasks ({args.maps or 'held-out generated'})", flush=True)
+
+    key = jax.random.PRNGKey(args.seed)
+    results = {}
+    for name, (cfg, agents) in loaded.items():
+        results[name] = ev.evaluate_student(cfg, agents, key, seed_axis=True, tasks=tasks)
+        print(f"  {name}: success {results[name]['mean']['success']:.3f}", flush=True)
+    if args.controllers:
+        if env_name != "nav":
+            raise SystemExit("--controllers: navigation only")
+        for name in CONTROLLERS:
+            results[name] = ev.evaluate_controller(base_cfg, name, key, tasks=tasks)
+            print(f"  {name}: success {results[name]['mean']['success']:.3f}", flush=True)
+
+    print(table(results, NAV_METRICS if env_name == "nav" else QUADRUPED_METRICS))
+    if args.json:
+        pathlib.Path(args.json).write_text(json.dumps(
+            {"env": env_name, "tasks": args.maps or f"held-out:{args.tasks}", "num_tasks": int(num_tasks),
+             "results": {k: {**r, "per_seed": {m: v.tolist() for m, v in r["per_seed"].items()}}
+                         for k, r in results.items()}}, indent=2))
+    if args.csv:
+        with open(args.csv, "w", newline="") as f:
+            writer = csv.writer(f)
+            metrics = sorted(next(iter(results.values()))["per_seed"]) if results else []
+            writer.writerow(["policy", "seed", *metrics])
+            for name, r in results.items():
+                for i in range(len(r["per_seed"][metrics[0]])):
+                    writer.writerow([name, i, *(float(r["per_seed"][m][i]) for m in metrics)])
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
