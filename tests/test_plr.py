@@ -62,7 +62,8 @@ def step_fn(curriculum):
 
 # One compiled step per curriculum shape, shared by the tests below.
 CURATED = toy_curriculum(plr_new_levels="reference", plr_capacity=6)          # dedup, robust
-UNCURATED = toy_curriculum(plr_new_levels="reference", plr_capacity=6, plr_deduplicate=False, plr_robust=False)
+UNCURATED = toy_curriculum(plr_new_levels="reference", plr_capacity=6, plr_deduplicate=False, plr_robust=False,
+                           plr_score="max_mc")
 STEP_CURATED, STEP_UNCURATED = step_fn(CURATED), step_fn(UNCURATED)
 
 
@@ -86,6 +87,13 @@ def run(curriculum, step, seed, num_steps):
 def test_config_errors_name_the_field(field, value):
     with pytest.raises(ConfigError, match=f"curriculum.{field}"):
         CurriculumConfig(**{field: value})
+
+
+def test_config_fields_read_from_strings_and_round_trip():
+    cfg = gj.Config.preset("nav", "tiny").override({"method": "accel", "curriculum.plr_robust": "false",
+                                                    "curriculum.plr_capacity": "64", "curriculum.plr_score": "max_mc"})
+    assert (cfg.curriculum.plr_robust, cfg.curriculum.plr_capacity) == (False, 64)
+    assert gj.Config.from_dict(cfg.to_dict()) == cfg
 
 
 def test_curricula_without_a_decoder_are_refused():
@@ -212,6 +220,22 @@ def test_record_matches_sequential_insertion(seed):
     np.testing.assert_array_equal(np.asarray(inserted), [tuple(fp) in in_buffer for fp in fps])
 
 
+@pytest.mark.parametrize("score", ["pvl", "max_mc"])
+def test_level_scores_use_the_entry_record_for_max_mc(score):
+    rng = np.random.default_rng(0)
+    levels = plr.Levels(PointTask(goal=jnp.zeros((C_REC, 2))), jnp.zeros((C_REC, L)), jnp.zeros(C_REC, bool))
+    record_ = rng.normal(size=C_REC).astype(np.float32)
+    buffer = plr.empty_buffer(levels, C_REC).replace(max_returns=jnp.asarray(record_))
+    visit = np.array([-1, 0, 2, 2, -1, 4])
+    student = AgentScores(*(jnp.asarray(rng.normal(size=S_REC), jnp.float32) for _ in range(4)))
+    scores, best = plr.level_scores(score, buffer, jnp.asarray(visit), student)
+    window = np.asarray(student.max_return)
+    want_best = np.where(visit >= 0, np.maximum(record_[visit], window), window)
+    np.testing.assert_allclose(np.asarray(best), want_best)
+    want = np.asarray(student.positive_value_loss) if score == "pvl" else want_best - np.asarray(student.first_value)
+    np.testing.assert_allclose(np.asarray(scores), want, rtol=1e-6)
+
+
 # ---- buffer invariants over curriculum runs --------------------------------------------------
 
 
@@ -253,6 +277,7 @@ def test_without_deduplication_duplicates_appear_and_every_slot_trains():
         new, size = entries(after.buffer)
         duplicates += size - len(new)
         assert np.asarray(proposal.student_mask).all()
+        assert np.isfinite(np.asarray(after.buffer.scores)[np.asarray(after.buffer.filled)]).all()
     assert duplicates > 0, "10 reference levels drawn into 6 entries without a check should repeat"
 
 

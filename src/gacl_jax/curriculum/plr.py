@@ -27,6 +27,7 @@ Methods:
   per-slot `student_mask` that train.py hands to `ppo.update` as its policy mask. The actor
   and critic are separate networks (agents/networks.py), so the policy gets no gradient from
   new levels; the critic still fits them, which keeps the values their scores use calibrated.
+  (Adam's momentum still moves the policy a little on a step where no slot replays.)
 - accel: ACCEL (Parker-Holder, Jiang, Dennis, Samvelyan, Foerster, Grefenstette, Rocktaeschel
   2022, "Evolving Curricula with Regret-Based Environment Design"): PLR plus edits. Every
   replayed level (drawn by the priority, so high regret) leaves a child, its latent moved by
@@ -47,6 +48,14 @@ held 4000 levels; plr_capacity defaults to 256 because a level's expected wait b
 replays is C / (p S) outer steps: 16 at the quick preset's S = 32 slots with C = 256, but 250,
 longer than the quick run, with 4000. At the paper's size (S = 128, 5000 outer steps) a larger
 buffer (1000 to 4000) keeps levels longer at the same wait-to-run ratio as robust PLR's.
+plr_min_fill = 0.5: replays start once half the buffer is filled, so the first ones choose
+among C / 2 scored levels, not the first batch. plr_deduplicate on: a reference task drawn
+twice, or two decodes repaired into the same map, would otherwise take two entries (the check
+compares 64-bit fingerprints, [S, C] per step). accel_edit_std = 0.1, measured on the quick
+preset's nav VAE over 256 prior latents: a step of 0.1 changes 1.5 % of the 900 cells (0.7 %
+at 0.05, 2.9 % at 0.2, 6.6 % at 0.5), leaves no child equal to its parent, and moves D_nav by
+0.018 on average against a spread (std) of 0.12 among the parents: a near neighbour that is
+still a new level, as ACCEL's few-cell edits are.
 
 plr and accel share one compiled program (edits are a traced switch in the state). Everything
 is pure and jittable with fixed shapes; the buffer lives in the curriculum state that
@@ -186,12 +195,17 @@ def resolve_visits(buffer: LevelBuffer, fingerprints: jax.Array, replay: jax.Arr
     return visit, new & ~same_earlier_slot.any(1)
 
 
-def level_scores(score: str, student: AgentScores, best_return: jax.Array) -> jax.Array:
-    """[S]: the level score `score` ("pvl" or "max_mc") of each slot, best_return [S] being the
-    best discounted return the student has reached on the slot's level."""
+def level_scores(score: str, buffer: LevelBuffer, visit: jax.Array, student: AgentScores
+                 ) -> tuple[jax.Array, jax.Array]:
+    """(scores [S], best_return [S]) of the slots' levels: best_return is the best discounted
+    return the student has reached on the level (the window's best, or the entry's record where
+    visit [S] names one); the score is "pvl" (positive value loss) or "max_mc" (best_return
+    minus the critic's value of the first observation)."""
+    best_return = jnp.where(visit >= 0, jnp.maximum(buffer.max_returns[visit], student.max_return),
+                            student.max_return)
     if score == "pvl":
-        return student.positive_value_loss
-    return best_return - student.first_value
+        return student.positive_value_loss, best_return
+    return best_return - student.first_value, best_return
 
 
 def record(buffer: LevelBuffer, levels: Levels, fingerprints: jax.Array, visit: jax.Array, candidate: jax.Array,
@@ -346,12 +360,10 @@ class PLRCurriculum:
     def observe(self, state: PLRState, proposal: PLRProposal, results: methods.Results, key):
         c = self.cfg.curriculum
         k_teacher, k_edit = jax.random.split(key)
-        buffer, student = state.buffer, results.student
+        buffer = state.buffer
         fingerprints = fingerprint(proposal.levels.tasks)
         visit, candidate = resolve_visits(buffer, fingerprints, proposal.replay, proposal.index, c.plr_deduplicate)
-        best_return = jnp.where(visit >= 0, jnp.maximum(buffer.max_returns[visit], student.max_return),
-                                student.max_return)
-        scores = level_scores(c.plr_score, student, best_return)
+        scores, best_return = level_scores(c.plr_score, buffer, visit, results.student)
         buffer, inserted = record(buffer, proposal.levels, fingerprints, visit, candidate, scores, best_return)
 
         edit = jax.random.normal(k_edit, state.children.shape) * c.accel_edit_std
