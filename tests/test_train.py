@@ -13,7 +13,8 @@ import gacl_jax as gj
 from gacl_jax.config import METHODS
 
 # Metrics that are NaN by design when a step has no slot of that kind (e.g. no grounded slot).
-MAY_BE_NAN = ("student_return_norm_teacher", "student_return_norm_grounded")
+# (decode shares: when every slot replays a PLR buffer level, nothing was decoded.)
+MAY_BE_NAN = ("student_return_norm_teacher", "student_return_norm_grounded", "decode_repaired", "decode_replaced")
 SEEDS = 2
 
 
@@ -61,18 +62,22 @@ def test_one_seed_runs_and_counts_steps(gacl_run):
 
 
 @pytest.mark.slow
-@pytest.mark.skip(reason="known defect: jit(vmap(train)) hangs on the CPU backend (all XLA threads idle); "
-                         "under investigation, see the README's known issues")
-def test_vmap_over_seeds_compiles_once(gacl_run):
-    cfg, train, _, _ = gacl_run
-    jitted = jax.jit(jax.vmap(train))
-    out = jax.block_until_ready(jitted(_keys(0)))
-    jax.block_until_ready(jitted(_keys(1)))
-    assert jitted._cache_size() == 1
+def test_vmap_over_seeds_equals_seeds_one_by_one(gacl_run):
+    """jit(vmap(train)) over SEEDS keys runs (it used to hang on the CPU: see test_vmap_init.py)
+    and gives per seed the metrics and final state of jit(train) on that key alone, to float
+    tolerance (batching reorders reductions)."""
+    cfg, train, one_seed, _ = gacl_run
+    keys = _keys(0)
+    out = jax.block_until_ready(jax.jit(jax.vmap(train))(keys))
     for k, v in out.metrics.items():
         assert v.shape == (SEEDS, cfg.num_outer_steps), k
-    p = jax.tree.leaves(out.state.student.params)[0]
-    assert not np.allclose(p[0], p[1]), "two seeds trained the same student"
+    for s in range(SEEDS):
+        alone = jax.block_until_ready(one_seed(keys[s]))
+        assert alone.metrics.keys() == out.metrics.keys()
+        for k, v in alone.metrics.items():
+            np.testing.assert_allclose(out.metrics[k][s], v, rtol=1e-4, atol=1e-6, err_msg=f"seed {s}: {k}")
+        for a, b in zip(jax.tree.leaves(out.state), jax.tree.leaves(alone.state)):
+            np.testing.assert_allclose(np.asarray(a)[s], b, rtol=1e-4, atol=1e-6, err_msg=f"seed {s}: state")
 
 
 def test_chunks_equal_one_scan(gacl_run):
@@ -112,9 +117,10 @@ def test_every_method_runs_on_nav(method, nav_reference):
         assert np.all(grounded == 1.0)
     if method in ("dr", "clutr", "paired", "gacl_no_grounding"):
         assert np.all(grounded == 0.0)
-    has_teacher = method not in ("base", "manual", "dr")
-    assert ("regret" in out.metrics) == has_teacher
-    assert ("antagonist/value_loss" in out.metrics) == has_teacher
+    has_antagonist = method not in ("base", "manual", "dr", "plr", "accel")
+    assert ("antagonist/value_loss" in out.metrics) == has_antagonist
+    if method not in ("plr", "accel"):  # PLR scores its levels with the student's regret estimate
+        assert ("regret" in out.metrics) == has_antagonist
 
 
 @pytest.mark.slow

@@ -1,7 +1,7 @@
 """Actor-critic networks (Flax linen): a Gaussian policy and a value function as separate MLPs."""
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Callable
 
 import distrax
 import flax.linen as nn
@@ -15,6 +15,25 @@ if TYPE_CHECKING:
     from gacl_jax.agents.ppo import PPOConfig
 
 ACTIVATIONS = {"tanh": nn.tanh, "relu": nn.relu, "silu": nn.silu, "elu": nn.elu}
+
+
+def orthogonal(scale: float) -> Callable:
+    """`nn.initializers.orthogonal(scale)` that stays unbatched under `jax.vmap` (a loop instead).
+
+    The initialiser takes a QR decomposition (LAPACK geqrf/orgqr on the CPU). Under `vmap` over
+    seeds that QR is one batched LAPACK call, and jaxlib 0.10's CPU LAPACK kernels split a batch
+    over XLA's intra-op thread pool and block until it is done: when XLA runs as many such calls
+    at once as the pool has threads (the layers of the student, antagonist and teacher are
+    independent), every pool thread waits for work queued behind itself and `jit(vmap(train))`
+    hangs with all threads idle. `sequential_vmap` runs one unbatched QR per seed, as a one-seed
+    run does, so every seed gets bit-identical weights; it only costs a loop at initialisation.
+    """
+    base = nn.initializers.orthogonal(scale)
+
+    def init(key: jax.Array, shape: tuple[int, ...], dtype=jnp.float32) -> jax.Array:
+        return jax.custom_batching.sequential_vmap(lambda k: base(k, shape, dtype))(key)
+
+    return init
 
 
 class ActorCritic(nn.Module):
@@ -40,19 +59,19 @@ class ActorCritic(nn.Module):
         v.require(self.activation in ACTIVATIONS, "activation",
                   f"must be one of {tuple(ACTIVATIONS)}, got {self.activation!r}")
         act = ACTIVATIONS[self.activation]
-        hidden_init = nn.initializers.orthogonal(np.sqrt(2.0))
+        hidden_init = orthogonal(np.sqrt(2.0))
 
         x = obs
         for i, size in enumerate(self.hidden_sizes):
             x = act(nn.Dense(size, kernel_init=hidden_init, name=f"actor_hidden_{i}")(x))
-        mean = nn.Dense(self.action_dim, kernel_init=nn.initializers.orthogonal(0.01), name="actor_mean")(x)
+        mean = nn.Dense(self.action_dim, kernel_init=orthogonal(0.01), name="actor_mean")(x)
         log_std = self.param("log_std", nn.initializers.constant(self.init_log_std), (self.action_dim,))
         dist = distrax.MultivariateNormalDiag(mean, jnp.exp(log_std))
 
         y = obs
         for i, size in enumerate(self.hidden_sizes):
             y = act(nn.Dense(size, kernel_init=hidden_init, name=f"critic_hidden_{i}")(y))
-        value = nn.Dense(1, kernel_init=nn.initializers.orthogonal(1.0), name="critic_value")(y)
+        value = nn.Dense(1, kernel_init=orthogonal(1.0), name="critic_value")(y)
         return dist, jnp.squeeze(value, -1)
 
 
