@@ -7,6 +7,8 @@ efficiency, return) per seed, with their mean and standard deviation over seeds.
 """
 from __future__ import annotations
 
+import sys
+import types
 from typing import Any
 
 import jax
@@ -68,6 +70,28 @@ def run_episodes(env, act_fn, tasks: Any, key: jax.Array, episode_length: int) -
                                                   jax.random.split(k_act, episode_length))
     recorded["finished"] = finished.astype(jnp.float32)
     return recorded
+
+
+def rollout(env, policy, task: Any, key: jax.Array, steps: int) -> np.ndarray:
+    """qpos [t, nq] of one env (unbatched `task`) under `policy(obs) -> action` from its reset
+    to its first episode end (at most `steps` steps), for `env.render`."""
+
+    @jax.jit
+    def run(key):
+        state = env.reset(key, task)
+
+        def step(state, _):
+            state = env.step(state, policy(state.obs))
+            return state, (state.data.qpos, state.done)
+
+        _, (qpos, done) = jax.lax.scan(step, state, None, length=steps)
+        return state.data.qpos, qpos, done
+
+    first, qpos, done = jax.device_get(run(key))
+    ended = np.flatnonzero(done > 0)
+    # after the step that ends an episode the state is already the next episode's start
+    last = ended[0] if len(ended) else steps
+    return np.concatenate([first[None], qpos[:last]], 0)
 
 
 def _summarise(m: dict) -> dict:
@@ -158,3 +182,15 @@ def _interquartile_mean(x: np.ndarray) -> float:
     x = np.sort(x)
     cut = int(0.25 * len(x))
     return x[cut:len(x) - cut].mean()
+
+
+class _CallableModule(types.ModuleType):
+    """`gacl_jax.evaluate` names both this module and its `evaluate` function (DESIGN.md's public
+    API): once the module is imported, Python binds the package attribute to the module, so the
+    module itself must call like the function for `gj.evaluate(cfg, state, key)` to keep working."""
+
+    def __call__(self, *args, **kwargs):
+        return evaluate(*args, **kwargs)
+
+
+sys.modules[__name__].__class__ = _CallableModule

@@ -1,0 +1,187 @@
+"""The paper's experiments end to end: train every method and ablation for both envs, evaluate
+them on the same held-out tasks, and write the tables, figures and videos under one folder.
+
+    python experiments/reproduce.py --preset tiny --out results/tiny
+    python experiments/reproduce.py --preset session --envs nav --seeds 5 --out results/nav
+
+Writes into --out:
+  <env>/<method>/        each run's folder (config, metrics.csv, checkpoints, evaluation.json)
+  results.md             the main table and the ablation table per env, in the paper's layout
+                         (mean ± std over seeds, student and total env steps per row; dr is an
+                         oracle: it trains on the deployment generator itself), and the other
+                         curricula (PAIRED, PLR, ACCEL, gacl_plr) in a third table
+  results.csv            every number of the tables, one row per (env, method)
+  difficulty.png         task difficulty over training, one panel per env, one curve per method
+  snapshots_<env>.png    tasks GACL wrote at 25, 50, 75 and 100 % of training (the first method
+                         given where gacl is not among --methods)
+  rollout_<env>.gif      that method's student on the first held-out task, rendered with MuJoCo
+                         (offscreen: MUJOCO_GL=egl on a GPU, osmesa with libosmesa6 on a CPU)
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import pathlib
+import sys
+
+import jax
+import numpy as np
+
+MAIN = ("base", "manual", "clutr", "dr", "gacl")
+ABLATIONS = ("gacl", "gacl_no_grounding", "gacl_no_task", "gacl_no_performance")
+OTHERS = ("paired", "plr", "accel", "gacl_plr")
+LABELS = {"gacl": "GACL", "base": "Base RL", "manual": "Manual curriculum", "clutr": "CLUTR",
+          "dr": "DR (oracle: the deployment generator)", "gacl_no_grounding": "GACL w/o grounding",
+          "gacl_no_task": "GACL w/o task tracking", "gacl_no_performance": "GACL w/o performance monitoring",
+          "paired": "PAIRED (writes tasks directly)", "plr": "Robust PLR", "accel": "ACCEL", "gacl_plr": "GACL + PLR"}
+METRICS = {"nav": ("success", "progress", "steps_success", "return", "speed"),
+           "quadruped": ("success", "distance", "footstep_efficiency", "return")}
+SNAPSHOT_FRACTIONS = (0.25, 0.5, 0.75, 1.0)
+
+
+def parse_args(argv=None):
+    from gacl_jax.config import METHODS, PRESETS
+
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--preset", choices=PRESETS, default="tiny")
+    p.add_argument("--envs", nargs="+", choices=("nav", "quadruped"), default=["nav", "quadruped"])
+    p.add_argument("--methods", nargs="+", choices=METHODS, default=list(METHODS))
+    p.add_argument("--seeds", type=int, default=1, help="seeds per method, trained together through vmap")
+    p.add_argument("--eval-tasks", type=int, default=None, help="held-out tasks (default: 32 at tiny, else 1000)")
+    p.add_argument("--video-steps", type=int, default=120, help="most frames of each rollout video")
+    p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE", help="override for every run")
+    p.add_argument("--out", default="results")
+    return p.parse_args(argv)
+
+
+def train_and_evaluate(env: str, method: str, args, out: pathlib.Path) -> dict:
+    """One method's run folder (trained unless it already holds a finished run) and its
+    evaluation; returns {'cfg', 'evaluation', 'metrics'}."""
+    import gacl_jax as gj
+    from gacl_jax import experiment
+
+    overrides = dict(item.split("=", 1) for item in args.set)
+    cfg = gj.Config.preset(env, args.preset, method=method, **overrides)
+    folder = out / env / method
+    print(f"== {env} / {method}: {cfg.num_envs} envs x {cfg.rollout_steps} steps x {cfg.num_outer_steps} "
+          f"outer steps, {args.seeds} seed(s)", flush=True)
+    result = experiment.run(cfg, folder, seeds=args.seeds, chunk=max(1, cfg.num_outer_steps // 4),
+                            checkpoint_every=4)
+    num_tasks = args.eval_tasks or (32 if args.preset == "tiny" else 1000)
+    report = gj.evaluate(cfg, result["state"], jax.random.PRNGKey(1), num_tasks=num_tasks)
+    (folder / "evaluation.json").write_text(json.dumps(
+        {k: v for k, v in report.items() if k != "per_seed"}
+        | {"per_seed": {k: v.tolist() for k, v in report["per_seed"].items()}}, indent=2))
+    return {"cfg": cfg, "evaluation": report, "metrics": experiment.read_metrics(folder / experiment.METRICS_FILE),
+            "state": result["state"], "folder": folder}
+
+
+def final_steps(metrics: dict) -> tuple[float, float]:
+    """(student, total) env steps per seed at the end of training, from metrics.csv."""
+    last = metrics["step"] == metrics["step"].max()
+    return float(metrics["env_steps_student"][last].mean()), float(metrics["env_steps_total"][last].mean())
+
+
+def table(env: str, methods: tuple[str, ...], runs: dict) -> list[str]:
+    """Markdown rows of one table: method, student steps, total steps, mean ± std per metric."""
+    metrics = METRICS[env]
+    lines = ["| method | student env steps | total env steps | " + " | ".join(metrics) + " |",
+             "| --- | --- | --- |" + " --- |" * len(metrics)]
+    for m in methods:
+        if m not in runs:
+            continue
+        r = runs[m]["evaluation"]
+        student, total = final_steps(runs[m]["metrics"])
+        cells = [f"{r['mean'][k]:.3f} ± {r['std'][k]:.3f}" for k in metrics]
+        lines.append(f"| {LABELS[m]} | {student:.3g} | {total:.3g} | " + " | ".join(cells) + " |")
+    return lines
+
+
+def write_tables(out: pathlib.Path, runs: dict[str, dict]) -> None:
+    md, rows = ["# Results", ""], []
+    for env, env_runs in runs.items():
+        seeds = next(iter(env_runs.values()))["evaluation"]["per_seed"]["success"].shape[0]
+        tasks = next(iter(env_runs.values()))["evaluation"]["num_tasks"]
+        md += [f"## {env}: {tasks} held-out tasks, {seeds} seed(s), mean ± std over seeds", ""]
+        for title, methods in (("Main results", MAIN), ("Ablations", ABLATIONS), ("Other curricula", OTHERS)):
+            if any(m in env_runs for m in methods):
+                md += [f"### {title}", "", *table(env, methods, env_runs), ""]
+        for m, run in env_runs.items():
+            student, total = final_steps(run["metrics"])
+            r = run["evaluation"]
+            rows.append({"env": env, "method": m, "label": LABELS[m], "oracle": m == "dr", "seeds": seeds,
+                         "student_env_steps": student, "total_env_steps": total,
+                         **{f"{k}_mean": r["mean"][k] for k in METRICS[env]},
+                         **{f"{k}_std": r["std"][k] for k in METRICS[env]}})
+    (out / "results.md").write_text("\n".join(md))
+    with open(out / "results.csv", "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+
+
+def difficulty_figure(out: pathlib.Path, runs: dict[str, dict]) -> None:
+    from gacl_jax import viz
+
+    panels = {}
+    for env, env_runs in runs.items():
+        curves = {}
+        for m, run in env_runs.items():
+            metrics = run["metrics"]
+            steps = np.unique(metrics["step"])
+            x = np.array([metrics["env_steps_student"][metrics["step"] == s].mean() for s in steps])
+            y = np.array([np.nanmean(metrics["difficulty"][metrics["step"] == s]) for s in steps])
+            curves[LABELS[m]] = (x, y)
+        panels[env] = curves
+    viz.curves_figure(panels, "task difficulty (D_nav / D_loc)", out / "difficulty.png")
+
+
+def snapshot_figure(out: pathlib.Path, env: str, run: dict) -> None:
+    from gacl_jax import experiment, viz
+
+    snapshots = experiment.load_snapshots(run["folder"])
+    steps = np.array(sorted(snapshots))
+    total = run["cfg"].num_outer_steps
+    chosen = [int(steps[np.argmin(np.abs(steps - f * total))]) for f in SNAPSHOT_FRACTIONS]
+    method = LABELS[run["cfg"].method]
+    viz.snapshot_figure([(f"{method}: {int(100 * f)} % (outer step {s})", snapshots[s]) for f, s in zip(SNAPSHOT_FRACTIONS, chosen)],
+                        out / f"snapshots_{env}.png", "nav" if env == "nav" else "quadruped")
+
+
+def rollout_video(out: pathlib.Path, env_name: str, run: dict, max_steps: int) -> None:
+    """The trained student (first seed, mean action) on the first held-out task."""
+    from gacl_jax import domains, evaluate, viz
+    from gacl_jax.agents import networks, ppo
+
+    cfg = run["cfg"]
+    env = domains.make_env(cfg)
+    task = jax.tree.map(lambda x: x[0], evaluate.held_out_tasks(cfg, 1))
+    student = jax.tree.map(lambda x: x[0], run["state"].student)
+    network = networks.make_network(cfg.student, env.action_size)
+    act = lambda obs: ppo.act(cfg.student, network, student, obs, jax.random.PRNGKey(0), deterministic=True)[0]
+    qpos = evaluate.rollout(env, act, task, jax.random.PRNGKey(2), min(max_steps, env.config.episode_length))
+    frames = env.render(qpos, task, width=320, height=240)
+    viz.save_video(frames, out / f"rollout_{env_name}.gif", fps=max(1, round(1.0 / env.config.control_dt)))  # real time
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    out = pathlib.Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    runs: dict[str, dict] = {}
+    for env in args.envs:
+        runs[env] = {m: train_and_evaluate(env, m, args, out) for m in args.methods}
+    write_tables(out, runs)
+    difficulty_figure(out, runs)
+    for env, env_runs in runs.items():
+        shown = env_runs["gacl"] if "gacl" in env_runs else next(iter(env_runs.values()))
+        snapshot_figure(out, env, shown)
+        rollout_video(out, env, shown, args.video_steps)
+    print((out / "results.md").read_text())
+    print(f"tables, figures and videos in {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,160 @@
+"""What a researcher runs: experiment.run / resume, load_policy, experiments/evaluate.py,
+experiments/reproduce.py and the navigation controllers, at the tiny preset on the CPU.
+
+One tiny Base RL run folder is trained once per module and shared (Base RL compiles fastest);
+GACL's pipeline is covered by test_train.py and by the slow full reproduce test."""
+import importlib.util
+import json
+import pathlib
+import sys
+
+import jax
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+import gacl_jax as gj
+from gacl_jax import controllers, domains, experiment
+from gacl_jax import evaluate as ev
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+OUTER_STEPS = 4
+
+
+def _script(name):
+    spec = importlib.util.spec_from_file_location(name, ROOT / "experiments" / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def _cfg():
+    return gj.Config.preset("nav", "tiny", method="base", num_outer_steps=OUTER_STEPS)
+
+
+@pytest.fixture(scope="module")
+def base_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("runs") / "base"
+    result = experiment.run(_cfg(), out, chunk=1, checkpoint_every=1, progress=False)
+    return out, result
+
+
+def test_run_folder_holds_what_a_rerun_needs(base_run):
+    out, result = base_run
+    record = json.loads((out / experiment.CONFIG_FILE).read_text())
+    assert record["version"] == gj.__version__
+    assert gj.Config.from_dict(record["config"]) == _cfg()
+    metrics = experiment.read_metrics(out / experiment.METRICS_FILE)
+    np.testing.assert_array_equal(metrics["step"], np.arange(1, OUTER_STEPS + 1))
+    assert result["steps"] == OUTER_STEPS
+    assert sorted(experiment.load_snapshots(out)) == list(range(1, OUTER_STEPS + 1))
+    assert any((out / "tensorboard").iterdir())
+    assert (out / experiment.POLICY_DIR).is_dir() and (out / experiment.CHECKPOINT_DIR).is_dir()
+
+
+def test_resume_ends_where_an_unstopped_run_ends(base_run, tmp_path):
+    out, result = base_run
+    stopped = tmp_path / "stopped"
+    experiment.run(_cfg(), stopped, chunk=1, checkpoint_every=1, progress=False, stop_after_chunks=2)
+    assert len(experiment.read_metrics(stopped / experiment.METRICS_FILE)["step"]) == 2
+    resumed = experiment.resume(stopped, progress=False)
+    for a, b in zip(jax.tree.leaves(resumed["state"]), jax.tree.leaves(result["state"])):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    m_resumed = experiment.read_metrics(stopped / experiment.METRICS_FILE)
+    m_whole = experiment.read_metrics(out / experiment.METRICS_FILE)
+    for k in m_whole:
+        np.testing.assert_array_equal(m_resumed[k], m_whole[k], err_msg=k)
+
+
+def test_time_limit_checkpoints_and_stops(tmp_path):
+    out = tmp_path / "limited"
+    result = experiment.run(_cfg(), out, chunk=1, checkpoint_every=100, progress=False, time_limit=0.0)
+    assert result["steps"] == 1
+    assert experiment.checkpoint.steps(out / experiment.CHECKPOINT_DIR) == [1]
+
+
+def test_load_policy_is_the_trained_student(base_run):
+    out, result = base_run
+    policy = jax.jit(gj.load_policy(out))
+    env = domains.make_env(_cfg())
+    obs = jax.random.normal(jax.random.PRNGKey(0), (5, env.observation_size))
+    action = np.asarray(policy(obs))
+    assert action.shape == (5, env.action_size) and np.all(np.abs(action) <= 1)
+    cfg, agents = experiment.load_agents(out)
+    for a, b in zip(jax.tree.leaves(agents), jax.tree.leaves(result["state"].student)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))  # both [seeds, ...]
+
+
+def test_evaluate_module_and_function_both_callable():
+    assert callable(gj.evaluate) and gj.evaluate.report is ev.report
+
+
+def test_evaluate_cli_on_a_folder_of_runs(base_run, tmp_path, capsys):
+    out, _ = base_run
+    path = tmp_path / "eval.json"
+    _script("evaluate").main([str(out.parent), "--tasks", "4", "--json", str(path), "--csv", str(tmp_path / "eval.csv")])
+    results = json.loads(path.read_text())["results"]
+    assert set(results) == {str(out)}
+    r = results[str(out)]
+    assert 0.0 <= r["mean"]["success"] <= 1.0 and r["num_tasks"] == 4
+    assert "| policy |" in capsys.readouterr().out
+    assert len((tmp_path / "eval.csv").read_text().splitlines()) == 1 + 1
+
+
+@pytest.mark.slow
+def test_controllers_on_held_out_maps():
+    """The planner drives the C-space shortest path: it reaches the goal on generated maps,
+    where driving straight at the goal mostly collides."""
+    cfg = _cfg()
+    tasks = ev.held_out_tasks(cfg, 8)
+    follower = ev.evaluate_controller(cfg, "path_follower", jax.random.PRNGKey(0), tasks=tasks)["mean"]
+    straight = ev.evaluate_controller(cfg, "straight_line", jax.random.PRNGKey(0), tasks=tasks)["mean"]
+    assert follower["success"] >= 0.75 and follower["collision"] <= 0.25
+    assert follower["progress"] > straight["progress"]
+
+
+@settings(max_examples=30, deadline=None)
+@given(st.floats(-1.0, 2.0), st.floats(-3.14, 3.14))
+def test_controller_commands_invert_the_env_mapping(v, omega):
+    env = domains.make_env(_cfg())
+    action = controllers._to_action(env, np.float32(v), np.float32(omega))
+    v_back, omega_back = env._command(action)
+    np.testing.assert_allclose([v_back, omega_back], [v, omega], atol=1e-5)
+
+
+def test_report_statistics_match_numpy():
+    x = np.array([0.1, 0.9, 0.4, 0.5, 0.3, 0.8, 0.2, 0.7])
+    r = ev.report({"success": x}, num_tasks=10)
+    assert r["mean"]["success"] == pytest.approx(x.mean())
+    assert r["iqm"]["success"] == pytest.approx(np.sort(x)[2:6].mean())
+    lo, hi = r["ci95"]["success"]
+    assert lo < x.mean() < hi and x.min() <= lo and hi <= x.max()
+
+
+def test_reproduce_tiny_writes_tables_figures_video(base_run, tmp_path):
+    pytest.importorskip("PIL")
+    out = tmp_path / "repro"
+    try:
+        _script("reproduce").main(["--preset", "tiny", "--envs", "nav", "--methods", "base", "--eval-tasks", "4",
+                                   "--video-steps", "20", "--set", f"num_outer_steps={OUTER_STEPS}", "--out", str(out)])
+    except Exception as e:  # rendering needs an offscreen GL (MUJOCO_GL=osmesa or egl)
+        if "gl" in type(e).__name__.lower() or "GL" in str(e):
+            pytest.skip(f"no offscreen OpenGL here: {e}")
+        raise
+    for name in ("results.md", "results.csv", "difficulty.png", "snapshots_nav.png", "rollout_nav.gif"):
+        assert (out / name).stat().st_size > 0, name
+    rows = (out / "results.csv").read_text().splitlines()
+    assert len(rows) == 2 and "base" in rows[1]
+    header, row = rows[0].split(","), rows[1].split(",")
+    values = dict(zip(header, row))
+    assert all(np.isfinite(float(values[k])) for k in header if k.endswith(("_mean", "_std", "_steps")))
+    metrics = experiment.read_metrics(out / "nav" / "base" / experiment.METRICS_FILE)
+    assert float(values["student_env_steps"]) == metrics["env_steps_student"][-1]
+    assert "Base RL" in (out / "results.md").read_text()
+    from PIL import Image
+
+    with Image.open(out / "rollout_nav.gif") as gif:
+        assert gif.n_frames > 1
+    with Image.open(out / "difficulty.png") as png:
+        assert png.size[0] > 100
