@@ -3,6 +3,7 @@
     python experiments/run.py --env nav --preset quick
     python experiments/run.py --env quadruped --method base --seeds 3 --out runs/quad
     python experiments/run.py --env nav --set curriculum.epsilon=0.5 --set student.learning_rate=1e-3
+    python experiments/run.py --env nav --seeds 3 --sweep epsilon=0.1,0.25,0.5
     python experiments/run.py --resume runs/quad
 """
 from __future__ import annotations
@@ -27,6 +28,9 @@ def parse_args(argv=None):
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
                    help="override a config field, dotted (repeatable): --set vae.latent_dim=16")
+    p.add_argument("--sweep", default=None, metavar="FIELD=V1,V2,...",
+                   help="train every value of one hyperparameter (x --seeds) in one vmapped program: "
+                        "curriculum.epsilon or a student PPO coefficient (learning_rate, ent_coef, ...)")
     p.add_argument("--reference", default=None, help=".npz of the user's reference tasks (BARN format)")
     p.add_argument("--out", default=None, help="run folder (default runs/<env>-<method>-<time>)")
     p.add_argument("--chunk", type=int, default=None, help="outer steps per compiled call (default: ~20 per run)")
@@ -71,18 +75,59 @@ def main(argv=None) -> int:
         print(f"gacl-jax {gj.__version__} on {jax.default_backend()}: env={cfg.env} method={cfg.method} "
               f"preset={args.preset} envs={cfg.num_envs} T={cfg.rollout_steps} outer steps={cfg.num_outer_steps} "
               f"seeds={args.seeds} -> {out}", flush=True)
-        result = experiment.run(cfg, out, seeds=args.seeds, seed=args.seed, chunk=chunk,
-                                checkpoint_every=args.checkpoint_every, reference=reference,
-                                reference_path=args.reference, time_limit=_seconds(args.time_limit))
+        try:
+            sweep = parse_sweep(args.sweep)
+            result = experiment.run(cfg, out, seeds=args.seeds, seed=args.seed, chunk=chunk,
+                                    checkpoint_every=args.checkpoint_every, reference=reference,
+                                    reference_path=args.reference, time_limit=_seconds(args.time_limit), sweep=sweep)
+        except gj.ConfigError as e:
+            raise SystemExit(f"config error: {e}")
     if not args.no_eval:
         report = gj.evaluate(cfg, result["state"], jax.random.PRNGKey(args.seed + 1), num_tasks=args.eval_tasks)
-        (out / "evaluation.json").write_text(json.dumps({k: v for k, v in report.items() if k != "per_seed"}
-                                                        | {"per_seed": {k: v.tolist() for k, v in report["per_seed"].items()}},
-                                                        indent=2))
-        print("held-out evaluation (%d tasks): " % report["num_tasks"]
-              + ", ".join(f"{k} {report['mean'][k]:.3f}±{report['std'][k]:.3f}" for k in sorted(report["mean"])))
+        record = {k: v for k, v in report.items() if k != "per_seed"}
+        record["per_seed"] = {k: v.tolist() for k, v in report["per_seed"].items()}
+        sweep = result["sweep"]
+        if sweep is None:
+            print("held-out evaluation (%d tasks): " % report["num_tasks"] + _means(report))
+        else:
+            record["per_value"] = per_value_reports(report, sweep)
+            for value, r in record["per_value"].items():
+                print(f"held-out evaluation ({report['num_tasks']} tasks), {sweep['field']}={value}: " + _means(r))
+        (out / "evaluation.json").write_text(json.dumps(record, indent=2))
     print(f"results in {out}")
     return 0
+
+
+def parse_sweep(text):
+    """'FIELD=V1,V2,...' -> experiment.run's sweep ({'field', 'values'}); None for None."""
+    if text is None:
+        return None
+    field, sep, values = text.partition("=")
+    try:
+        numbers = [float(x) for x in values.split(",") if x.strip()]
+    except ValueError:
+        numbers = None
+    if not sep or not field.strip() or not numbers:
+        raise SystemExit(f"--sweep expects FIELD=V1,V2,... with numbers, got {text!r}")
+    return {"field": field.strip(), "values": numbers}
+
+
+def per_value_reports(report, sweep):
+    """{value: the evaluation report over that value's seeds, without its per_seed part (the
+    whole report keeps every run's)}; runs are value-major (experiment.sweep_layout)."""
+    from gacl_jax import evaluate as ev
+
+    values = sweep["values"]
+    seeds = len(next(iter(report["per_seed"].values()))) // len(values)
+    out = {}
+    for i, x in enumerate(values):
+        r = ev.report({k: v[i * seeds:(i + 1) * seeds] for k, v in report["per_seed"].items()}, report["num_tasks"])
+        out[repr(x)] = {k: r[k] for k in r if k != "per_seed"}
+    return out
+
+
+def _means(report):
+    return ", ".join(f"{k} {report['mean'][k]:.3f}±{report['std'][k]:.3f}" for k in sorted(report["mean"]))
 
 
 def _seconds(minutes):

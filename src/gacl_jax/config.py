@@ -15,8 +15,9 @@ from typing import Any
 from gacl_jax import validation as v
 from gacl_jax.agents.ppo import PPOConfig, check_batch
 from gacl_jax.curriculum.teacher import CurriculumConfig
-from gacl_jax.envs.navigation import NavEnvConfig
+from gacl_jax.envs.navigation import ACTUATOR_TIME_CONSTANT, NavEnvConfig
 from gacl_jax.envs.quadruped import QuadrupedEnvConfig
+from gacl_jax.envs.randomisation import PhysicsRandomisation
 from gacl_jax.tasks.barn import BarnConfig
 from gacl_jax.tasks.terrain import TerrainConfig
 from gacl_jax.tasks.vae import VAEConfig
@@ -32,7 +33,8 @@ class Config:
     """A whole run. Sizes: `num_envs` parallel envs (one task slot each) run `rollout_steps` env
     steps per outer step; `num_outer_steps` outer steps in all ("epochs" in the paper).
     `reference_size`: how many tasks the generated default reference set holds (a user's own set
-    replaces it); `manual_stages`: the manual curriculum's number of equal stages."""
+    replaces it); `manual_stages`: the manual curriculum's number of equal stages; `physics`: the
+    student env's physics randomisation (off by default; envs/randomisation.py)."""
 
     env: str = "nav"
     method: str = "gacl"
@@ -49,6 +51,7 @@ class Config:
     teacher: PPOConfig = PPOConfig(learning_rate=1e-4, update_epochs=10, gamma=0.99)
     vae: VAEConfig = VAEConfig()
     curriculum: CurriculumConfig = CurriculumConfig()
+    physics: PhysicsRandomisation = PhysicsRandomisation()
 
     def __post_init__(self):
         v.one_of("env", self.env, ENVS)
@@ -65,6 +68,15 @@ class Config:
                 v.require(isinstance(value, expected), f.name, f"must be a {expected.__name__}, got {type(value).__name__}")
         check_batch(self.student, self.rollout_steps, self.num_envs, "student")
         check_batch(self.teacher, self.curriculum.teacher_horizon, self.num_envs, "teacher")
+        if self.env == "nav":
+            # the velocity actuators' time constant is mass / gain: its shortest randomised value
+            # must still hold the substep that NavEnvConfig checks against the nominal one
+            fastest = self.physics.motor[1] / self.physics.mass[0]
+            substep = self.nav.control_dt / self.nav.substeps
+            v.require(substep * fastest <= ACTUATOR_TIME_CONSTANT + 1e-9, "physics.motor",
+                      f"with nav, motor high / mass low = {fastest:.3g} shortens the actuator time constant to "
+                      f"{ACTUATOR_TIME_CONSTANT / fastest:.3g} s, below the substep nav.control_dt / nav.substeps = "
+                      f"{substep:.3g} s (explicit Euler); lower it or raise nav.substeps")
 
     # ---- building -------------------------------------------------------------------------
 
@@ -78,11 +90,19 @@ class Config:
         return base.override(overrides)
 
     def override(self, overrides: dict[str, Any]) -> "Config":
-        """A copy with dotted fields replaced: `cfg.override({"vae.latent_dim": 16})`."""
-        cfg = self
+        """A copy with dotted fields replaced: `cfg.override({"vae.latent_dim": 16})`. Every
+        change is made before the result is validated, so fields that must agree (num_envs and
+        teacher.num_minibatches) can change together; errors name the field."""
+        fields = self.to_dict()
         for dotted, value in overrides.items():
-            cfg = _set_dotted(cfg, dotted.split("."), value, dotted)
-        return cfg
+            _set_dotted(self, fields, dotted.split("."), value, dotted)
+        try:
+            return Config.from_dict(fields)
+        except v.ConfigError as e:
+            only = next(iter(overrides)) if len(overrides) == 1 else None
+            if only is None or only in str(e):
+                raise
+            raise v.ConfigError(f"{only}: {e}") from e
 
     def replace(self, **changes: Any) -> "Config":
         """`dataclasses.replace` for the top level (validated again)."""
@@ -107,27 +127,30 @@ def _section_type(f: dataclasses.Field):
     return t if dataclasses.is_dataclass(t) else None
 
 
-def _set_dotted(obj, parts: list[str], value: Any, dotted: str):
+def _set_dotted(obj, fields: dict[str, Any], parts: list[str], value: Any, dotted: str) -> None:
+    """Set `dotted` (split into `parts`) in `fields`, the dict form of the config `obj`."""
     names = {f.name for f in dataclasses.fields(obj)}
     head = parts[0]
     if head not in names:
         raise v.ConfigError(f"{dotted}: unknown field {head!r} of {type(obj).__name__}; known: {sorted(names)}")
-    if len(parts) == 1:
-        current = getattr(obj, head)
-        if dataclasses.is_dataclass(current):
-            raise v.ConfigError(f"{dotted}: is a section; set one of its fields, e.g. {dotted}.{dataclasses.fields(current)[0].name}")
-        value = _coerce(value, current, dotted)
-        return _rebuild(obj, {head: value}, dotted)
-    return _rebuild(obj, {head: _set_dotted(getattr(obj, head), parts[1:], value, dotted)}, dotted)
+    current = getattr(obj, head)
+    if len(parts) > 1:
+        if not dataclasses.is_dataclass(current):
+            raise v.ConfigError(f"{dotted}: {head!r} is a value, not a section")
+        return _set_dotted(current, fields[head], parts[1:], value, dotted)
+    if dataclasses.is_dataclass(current):
+        raise v.ConfigError(f"{dotted}: is a section; set one of its fields, e.g. {dotted}.{dataclasses.fields(current)[0].name}")
+    fields[head] = _coerce(value, current, dotted)
 
 
-def _rebuild(obj, changes, dotted):
-    try:
-        return dataclasses.replace(obj, **changes)
-    except v.ConfigError:
-        raise
-    except (TypeError, ValueError) as e:
-        raise v.ConfigError(f"{dotted}: {e}") from e
+def _named(error: v.ConfigError, section, prefix: str) -> v.ConfigError:
+    """`error` naming the field in full: a section used in several places (PPOConfig serves
+    `student` and `teacher`) names its fields bare, so "learning_rate: ..." raised while
+    building `student` becomes "student.learning_rate: ..."."""
+    message = str(error)
+    if prefix and message.split(":", 1)[0] in {f.name for f in dataclasses.fields(section)}:
+        return v.ConfigError(prefix + message)
+    return error
 
 
 def _coerce(value: Any, current: Any, dotted: str) -> Any:
@@ -163,17 +186,23 @@ def _from_dict(cls, d: dict[str, Any], prefix: str):
     known = {f.name for f in dataclasses.fields(cls)}
     unknown = set(d) - known
     if unknown:
-        raise v.ConfigError(f"{prefix or 'config'}: unknown fields {sorted(unknown)}")
+        raise v.ConfigError(f"{prefix.rstrip('.') or 'config'}: unknown fields {sorted(unknown)}")
     kwargs = {}
     for name, value in d.items():
         t = hints[name]
         if dataclasses.is_dataclass(t):
+            v.require(isinstance(value, dict), f"{prefix}{name}", f"must be a dict of fields, got {type(value).__name__}")
             kwargs[name] = _from_dict(t, value, f"{prefix}{name}.")
         elif isinstance(value, list):
             kwargs[name] = tuple(value)
         else:
             kwargs[name] = value
-    return cls(**kwargs)
+    try:
+        return cls(**kwargs)
+    except v.ConfigError as e:
+        raise _named(e, cls, prefix) from e
+    except (TypeError, ValueError) as e:  # e.g. a comparison with None in a section's checks
+        raise v.ConfigError(f"{prefix.rstrip('.') or 'config'}: {e}") from e
 
 
 # ---- presets --------------------------------------------------------------------------------
@@ -191,7 +220,7 @@ def _tiny(env: str) -> Config:
 
 
 def _quick(env: str) -> Config:
-    return Config(env=env, num_envs=32, rollout_steps=64, num_outer_steps=60,
+    return Config(env=env, num_envs=16, rollout_steps=32, num_outer_steps=40,
                   curriculum=CurriculumConfig(teacher_horizon=4),
                   vae=VAEConfig(steps=1500, widths=(16, 32, 64), hidden=256, kl_warmup_steps=300, log_every=500),
                   student=PPOConfig(learning_rate=3e-4, update_epochs=5, hidden_sizes=(128, 128)))

@@ -12,10 +12,14 @@ import jax
 import jax.numpy as jnp
 
 from gacl_jax import envs
+from gacl_jax import validation as v
 from gacl_jax.config import Config
 
 REFERENCE_SEED = 20250101  # the generated default reference set T_real
 HELD_OUT_SEED = 777_000_777  # evaluation tasks: a reserved seed, never used for training
+# The methods that need nothing of a domain but its env, reference tasks and difficulty; the
+# others decode or write nav / quadruped tasks (a task VAE, PAIRED's direct writer).
+CUSTOM_METHODS = ("base", "manual", "dr")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -102,3 +106,12 @@ def make(cfg: Config, reference: Any = None) -> Domain:
         return jax.vmap(lambda t: terrain.difficulty(t, cfg.terrain)["D_loc"])(tasks)
 
     return Domain(cfg, env, reference, difficulty)
+
+
+def check_custom(cfg: Config, domain: Domain, reference: Any = None) -> None:
+    """ConfigError unless `domain`, a user's own (e.g. over `envs.wrappers.TaskAdapter`), can
+    train with cfg.method."""
+    v.require(isinstance(domain, Domain), "domain", f"must be a domains.Domain, got {type(domain).__name__}")
+    v.require(reference is None, "reference", "give the reference tasks inside the custom domain, not beside it")
+    v.require(cfg.method in CUSTOM_METHODS, "method", f"must be one of {CUSTOM_METHODS} with a custom domain (the "
+              f"others decode or write nav / quadruped tasks), got {cfg.method!r}")

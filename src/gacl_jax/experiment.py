@@ -7,6 +7,10 @@ difficulty; the per-step metrics appended to `metrics.csv` (one row per outer st
 and TensorBoard; every `checkpoint_every` chunks and at the end, an atomic orbax checkpoint.
 `resume(out_dir)` continues a stopped run from its newest checkpoint and ends with the same
 result as a run that was never stopped.
+
+Sweeps: `sweep={'field': 'curriculum.epsilon', 'values': [0.1, 0.25, 0.5]}` (a field of
+`train.SWEEPABLE`) trains values x seeds runs in one vmapped program; metrics.csv gets a
+`sweep_value` column, and `sweep_summary.json` the final step's mean and std over seeds per value.
 """
 from __future__ import annotations
 
@@ -24,13 +28,15 @@ import numpy as np
 import gacl_jax
 from gacl_jax import checkpoint
 from gacl_jax.config import Config
-from gacl_jax.train import make_train
+from gacl_jax.train import check_hparams, make_train, sweep_field
+from gacl_jax.validation import require
 
 CONFIG_FILE = "config.json"
 METRICS_FILE = "metrics.csv"
 CHECKPOINT_DIR = "checkpoints"
 SNAPSHOT_DIR = "snapshots"
 POLICY_DIR = "policy"
+SWEEP_FILE = "sweep_summary.json"
 PROGRESS_KEYS = ("student/return", "student/success", "difficulty", "regret")
 
 
@@ -39,9 +45,9 @@ class NonFiniteError(RuntimeError):
 
 
 def save_run_config(out_dir: pathlib.Path, cfg: Config, seeds: int, seed: int, chunk: int,
-                    checkpoint_every: int, reference: str | None) -> None:
+                    checkpoint_every: int, reference: str | None, sweep: dict | None = None) -> None:
     record = {"config": cfg.to_dict(), "version": gacl_jax.__version__, "seeds": seeds, "seed": seed,
-              "chunk": chunk, "checkpoint_every": checkpoint_every, "reference": reference,
+              "chunk": chunk, "checkpoint_every": checkpoint_every, "reference": reference, "sweep": sweep,
               "jax": jax.__version__, "backend": jax.default_backend()}
     (out_dir / CONFIG_FILE).write_text(json.dumps(record, indent=2, sort_keys=True))
 
@@ -56,19 +62,24 @@ def load_run_config(out_dir: str | pathlib.Path) -> dict:
 def run(cfg: Config, out_dir: str | pathlib.Path, seeds: int = 1, seed: int = 0, chunk: int = 10,
         checkpoint_every: int = 1, reference: Any = None, reference_path: str | None = None,
         progress: bool = True, tensorboard: bool = True, stop_after_chunks: int | None = None,
-        time_limit: float | None = None) -> dict:
-    """Train `cfg` for `seeds` seeds into `out_dir`; returns {'state', 'metrics_file', 'steps'}.
+        time_limit: float | None = None, sweep: dict | None = None) -> dict:
+    """Train `cfg` for `seeds` seeds into `out_dir`; returns {'state', 'metrics_file', 'steps',
+    'sweep'}.
 
     stop_after_chunks: stop early after that many chunks (as if killed; `resume` continues).
     time_limit: seconds; after the first chunk that ends past it, checkpoint and stop (`resume`
     continues).
+    sweep: {'field': a SWEEPABLE field (or its last part), 'values': [v1, v2, ...]}: train every
+    value with the same `seeds` seeds, values x seeds runs in one program (state and metrics:
+    run r has value r // seeds and seed r % seeds).
     """
     out = pathlib.Path(out_dir)
+    sweep = check_sweep(cfg, sweep)
     out.mkdir(parents=True, exist_ok=True)
-    save_run_config(out, cfg, seeds, seed, chunk, checkpoint_every, reference_path)
+    save_run_config(out, cfg, seeds, seed, chunk, checkpoint_every, reference_path, sweep)
     (out / METRICS_FILE).unlink(missing_ok=True)
     return _loop(cfg, out, seeds, seed, chunk, checkpoint_every, reference, progress, tensorboard,
-                 start_state=None, stop_after_chunks=stop_after_chunks, time_limit=time_limit)
+                 start_state=None, stop_after_chunks=stop_after_chunks, time_limit=time_limit, sweep=sweep)
 
 
 def resume(out_dir: str | pathlib.Path, reference: Any = None, progress: bool = True, tensorboard: bool = True,
@@ -83,15 +94,40 @@ def resume(out_dir: str | pathlib.Path, reference: Any = None, progress: bool = 
         reference = load_reference(record["reference"])
     return _loop(cfg, out, record["seeds"], record["seed"], record["chunk"], record["checkpoint_every"], reference,
                  progress, tensorboard, start_state="resume", stop_after_chunks=stop_after_chunks,
-                 time_limit=time_limit)
+                 time_limit=time_limit, sweep=record.get("sweep"))
+
+
+def check_sweep(cfg: Config, sweep: dict | None) -> dict | None:
+    """The sweep with its field resolved (`sweep_field`) and values as floats; ConfigError for a
+    field that cannot be swept, repeated or no values, or a value the field does not take."""
+    if sweep is None:
+        return None
+    field = sweep_field(sweep["field"])
+    values = [float(x) for x in sweep["values"]]
+    require(len(values) >= 1 and len(set(values)) == len(values), field, f"a sweep needs distinct values, got {values}")
+    check_hparams(cfg, {field: values})
+    return {"field": field, "values": values}
+
+
+def sweep_layout(seeds: int, seed: int, sweep: dict | None) -> tuple[jax.Array, dict, list | None]:
+    """(keys [R, 2], hparams {field: float32 [R]} ({} without a sweep), value of each run [R] or
+    None) for R = values x seeds runs: run r has value r // seeds and seed r % seeds, so every
+    value trains the same seeds (paired comparisons)."""
+    keys = jax.random.split(jax.random.PRNGKey(seed), seeds)
+    if sweep is None:
+        return keys, {}, None
+    per_run = [x for x in sweep["values"] for _ in range(seeds)]
+    keys = jax.numpy.tile(keys, (len(sweep["values"]), 1))
+    return keys, {sweep["field"]: jax.numpy.asarray(per_run, jax.numpy.float32)}, per_run
 
 
 def _loop(cfg, out, seeds, seed, chunk, checkpoint_every, reference, progress, tensorboard, start_state,
-          stop_after_chunks, time_limit):
+          stop_after_chunks, time_limit, sweep=None):
     started = time.perf_counter()
     train = make_train(cfg, reference=reference, verbose=progress)
-    keys = jax.random.split(jax.random.PRNGKey(seed), seeds)
-    state = jax.jit(over_seeds(train.init, seeds))(keys)
+    keys, hparams, run_values = sweep_layout(seeds, seed, sweep)
+    runs = int(keys.shape[0])
+    state = jax.jit(over_seeds(lambda kh: train.init(*kh), runs))((keys, hparams))
     done = 0
     if start_state == "resume":
         state, meta = checkpoint.restore(out / CHECKPOINT_DIR, state)
@@ -102,11 +138,11 @@ def _loop(cfg, out, seeds, seed, chunk, checkpoint_every, reference, progress, t
 
     def run_steps(s, n):
         if n not in run_chunk:
-            run_chunk[n] = jax.jit(over_seeds(lambda st: train.run(st, n), seeds), donate_argnums=0)
+            run_chunk[n] = jax.jit(over_seeds(lambda st: train.run(st, n), runs), donate_argnums=0)
         return run_chunk[n](s)
 
     writer = _tensorboard(out) if tensorboard else None
-    steps_per_outer = cfg.num_envs * cfg.rollout_steps * seeds
+    steps_per_outer = cfg.num_envs * cfg.rollout_steps * runs
     total = cfg.num_outer_steps
     bar = _progress_bar(total, done) if progress else None
     chunks_done = 0
@@ -116,7 +152,7 @@ def _loop(cfg, out, seeds, seed, chunk, checkpoint_every, reference, progress, t
         state, metrics = run_steps(state, n)
         metrics = jax.device_get(metrics)
         elapsed = time.perf_counter() - t0
-        _append_metrics(out / METRICS_FILE, metrics, done)
+        _append_metrics(out / METRICS_FILE, metrics, done, seeds, run_values)
         _save_snapshot(out / SNAPSHOT_DIR, state.snapshot, done + n)
         if writer is not None:
             _write_tensorboard(writer, metrics, done)
@@ -143,7 +179,9 @@ def _loop(cfg, out, seeds, seed, chunk, checkpoint_every, reference, progress, t
         bar.close()
     if writer is not None:
         writer.close()
-    return {"state": state, "metrics_file": out / METRICS_FILE, "steps": done}
+    if sweep is not None:
+        (out / SWEEP_FILE).write_text(json.dumps(sweep_summary(out / METRICS_FILE), indent=2))
+    return {"state": state, "metrics_file": out / METRICS_FILE, "steps": done, "sweep": sweep}
 
 
 def over_seeds(fn, seeds: int):
@@ -167,11 +205,22 @@ def _summary(metrics: dict, sps: float) -> str:
 
 
 def _raise_nonfinite(metrics: dict, done: int, out: pathlib.Path):
-    flags = {k: np.asarray(v) for k, v in metrics.items() if k.endswith("nonfinite")}
-    culprit = [k.split("/")[0] for k, v in flags.items() if k != "nonfinite" and v.max() > 0] or ["unknown agent"]
-    first = int(np.argmax(np.asarray(metrics["nonfinite"]).max(0) > 0))
-    raise NonFiniteError(f"non-finite loss, gradient or parameters in {', '.join(sorted(set(culprit)))} at outer "
-                         f"step {done + first}; the last good checkpoint is in {out / CHECKPOINT_DIR}")
+    """NonFiniteError naming the agents (student, antagonist, teacher: their `<agent>/nonfinite`
+    flags) that went NaN/inf at the chunk's first bad outer step, that step as metrics.csv numbers
+    it (`done` + 1 is the chunk's first), the runs (under vmap) and the newest checkpoint, which
+    predates the fault (the last good one).
+    Later steps are not used: NaN spreads from one agent to the others within a few steps."""
+    bad = np.asarray(metrics["nonfinite"]) > 0  # [runs, n], carried: once set it stays set
+    first = int(np.argmax(bad.any(axis=0)))
+    runs = np.flatnonzero(bad[:, first])
+    agents = sorted(k.split("/")[0] for k, v in metrics.items()
+                    if k.endswith("/nonfinite") and (np.asarray(v)[runs, first] > 0).any()) or ["an unknown agent"]
+    in_runs = f" in run(s) {runs.tolist()} of {bad.shape[0]}" if bad.shape[0] > 1 else ""
+    kept = checkpoint.steps(out / CHECKPOINT_DIR)  # none is written once the flag is set
+    last = (f"the newest checkpoint, step {kept[-1]}, is from before it: {out / CHECKPOINT_DIR}" if kept
+            else "no checkpoint was written before it")
+    raise NonFiniteError(f"non-finite loss, gradient or parameters in {' and '.join(agents)} at outer step "
+                         f"{done + first + 1}{in_runs}; {last}")
 
 
 def _progress_bar(total: int, initial: int):
@@ -199,18 +248,37 @@ class _ChunkLines:
         pass
 
 
-def _append_metrics(path: pathlib.Path, metrics: dict, start: int) -> None:
-    """One row per (outer step, seed); metrics arrive as [seeds, n]."""
+def _append_metrics(path: pathlib.Path, metrics: dict, start: int, seeds: int | None = None,
+                    run_values: list | None = None) -> None:
+    """One row per (outer step, run); metrics arrive as [runs, n]. A run's seed is r % seeds; a
+    sweep (`run_values`: each run's value) adds the column `sweep_value`."""
     names = sorted(k for k, v in metrics.items() if np.ndim(v) == 2)
     new = not path.exists()
     with path.open("a", newline="") as f:
         w = csv.writer(f)
         if new:
-            w.writerow(["step", "seed", *names])
-        seeds, n = np.shape(metrics[names[0]])
+            w.writerow(["step", "seed", *(["sweep_value"] if run_values is not None else []), *names])
+        runs, n = np.shape(metrics[names[0]])
+        seeds = seeds or runs
         for i in range(n):
-            for s in range(seeds):
-                w.writerow([start + i + 1, s, *(_fmt(metrics[k][s, i]) for k in names)])
+            for r in range(runs):
+                value = [] if run_values is None else [_fmt(run_values[r])]
+                w.writerow([start + i + 1, r % seeds, *value, *(_fmt(metrics[k][r, i]) for k in names)])
+
+
+def sweep_summary(path: str | pathlib.Path) -> dict:
+    """{value (as text): {metric: {'mean', 'std'}}} over the seeds of each swept value at the
+    last outer step of the sweep's metrics.csv."""
+    m = read_metrics(path)
+    if "sweep_value" not in m:
+        raise ValueError(f"{path}: not the metrics of a sweep (no sweep_value column)")
+    last = m["step"] == m["step"].max()
+    summary = {}
+    for value in np.unique(m["sweep_value"][last]):
+        rows = last & (m["sweep_value"] == value)
+        summary[repr(float(value))] = {k: {"mean": float(np.mean(x[rows])), "std": float(np.std(x[rows]))}
+                                       for k, x in m.items() if k not in ("step", "seed", "sweep_value")}
+    return summary
 
 
 def _save_snapshot(folder: pathlib.Path, snapshot: Any, step: int) -> None:
@@ -272,7 +340,7 @@ def _write_tensorboard(writer, metrics: dict, start: int) -> None:
 
 def load_agents(out_dir: str | pathlib.Path) -> tuple[Config, Any]:
     """(config, student agent states with a leading seed axis) from the newest policy
-    checkpoint of the run in `out_dir`."""
+    checkpoint of the run in `out_dir` (a sweep's: one per run, value-major, see `sweep_layout`)."""
     from gacl_jax import domains
     from gacl_jax.agents import networks, ppo
 
@@ -281,7 +349,8 @@ def load_agents(out_dir: str | pathlib.Path) -> tuple[Config, Any]:
     cfg = Config.from_dict(record["config"])
     env = domains.make_env(cfg)
     network = networks.make_network(cfg.student, env.action_size)
-    keys = jax.random.split(jax.random.PRNGKey(0), record["seeds"])
+    sweep = record.get("sweep")
+    keys = jax.random.split(jax.random.PRNGKey(0), record["seeds"] * (len(sweep["values"]) if sweep else 1))
     template = jax.vmap(lambda k: ppo.init_agent(cfg.student, network, k, env.observation_size))(keys)
     agents, _ = checkpoint.restore(out / POLICY_DIR, template)
     return cfg, agents
@@ -289,8 +358,8 @@ def load_agents(out_dir: str | pathlib.Path) -> tuple[Config, Any]:
 
 def load_policy(out_dir: str | pathlib.Path, seed: int = 0, deterministic: bool = True):
     """A jittable `policy(obs [..., obs_size]) -> action [..., action_size]` (in [-1, 1]) from the
-    newest checkpoint of the run in `out_dir`, for seed index `seed`; the mean action unless
-    `deterministic=False` (then `policy(obs, key)` samples)."""
+    newest checkpoint of the run in `out_dir`, for seed index `seed` (in a sweep: the run index);
+    the mean action unless `deterministic=False` (then `policy(obs, key)` samples)."""
     from gacl_jax import domains
     from gacl_jax.agents import networks, ppo
 

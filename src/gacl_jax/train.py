@@ -14,19 +14,28 @@ One outer step ("epoch" in the paper), for S = `cfg.num_envs` task slots (one en
 
 Everything above is one jitted program; metrics are reduced to scalars per outer step, so a
 long run's memory stays flat.
+
+Sweeps: `train(key, hparams)` takes the SWEEPABLE hyperparameters as traced numbers kept in the
+train state, so `jax.vmap(train)(keys, hparams)` runs several values (times seeds) in one
+compiled program.
 """
 from __future__ import annotations
 
+import copy
 from typing import Any, Callable
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import struct
 
 from gacl_jax import domains
+from gacl_jax import validation as v
 from gacl_jax.agents import networks, ppo
 from gacl_jax.config import Config
 from gacl_jax.curriculum import methods, regret
+from gacl_jax.curriculum import teacher as teacher_lib
+from gacl_jax.envs import randomisation
 
 NUM_SNAPSHOT_TASKS = 4  # tasks kept from the latest outer step, for figures of what the teacher wrote
 
@@ -41,6 +50,7 @@ class TrainState:
     step:                int32 [], outer steps done.
     nonfinite:           float32 [], 1.0 once any loss, gradient or parameter was NaN or inf.
     snapshot:            the first NUM_SNAPSHOT_TASKS tasks of the latest outer step.
+    hparams:             {SWEEPABLE field: float32 []}, this run's swept hyperparameters ({} if none).
     """
 
     student: ppo.AgentState
@@ -50,6 +60,7 @@ class TrainState:
     step: jax.Array
     nonfinite: jax.Array
     snapshot: Any
+    hparams: dict = struct.field(default_factory=dict)
 
 
 @struct.dataclass
@@ -90,34 +101,105 @@ def normalised_return(episodes: dict, rewards: jax.Array, low: jax.Array, high: 
     return jnp.clip((ret - low) / jnp.maximum(high - low, 1e-6), 0.0, 1.0)
 
 
-def make_train(cfg: Config, reference: Any = None, vae_params: Any = None, verbose: bool = False) -> Callable:
-    """Build `train(key) -> TrainOutput` for `cfg`.
+# ---- sweeps: hyperparameters as traced numbers -------------------------------------------------
+# The student's (and antagonist's) PPO coefficients enter the compiled program only as numbers,
+# and the teacher's grounding probability lives in the curriculum state; every other field
+# changes array shapes or the program itself (one make_train per value for those).
+SWEEPABLE = ("curriculum.epsilon", "student.learning_rate", "student.ent_coef", "student.vf_coef",
+             "student.clip_eps", "student.gamma", "student.gae_lambda", "student.max_grad_norm")
+
+
+def sweep_field(name: str) -> str:
+    """The SWEEPABLE field that `name` names: itself, or its unique last part ('epsilon')."""
+    matches = [f for f in SWEEPABLE if name in (f, f.split(".")[-1])]
+    v.require(len(matches) == 1, name, "cannot be swept in one compiled program (it changes array shapes or the "
+              f"program: run one make_train per value); sweepable fields: {', '.join(SWEEPABLE)}")
+    return matches[0]
+
+
+def check_hparams(cfg: Config, hparams: dict) -> None:
+    """ConfigError unless every key of `hparams` is SWEEPABLE for `cfg.method` and every
+    concrete value (a number, or an array of them: a sweep's batch) is one `cfg.override` takes."""
+    for field, values in hparams.items():
+        v.require(field in SWEEPABLE, field, f"cannot be swept; sweepable fields: {', '.join(SWEEPABLE)}")
+        if field == "curriculum.epsilon":
+            v.require(_grounds(cfg), field, f"has no effect: method {cfg.method!r} never grounds (sweep it with "
+                      "gacl, gacl_no_task, gacl_no_performance or gacl_plr)")
+        if not isinstance(values, jax.core.Tracer):
+            for x in np.ravel(np.asarray(values, np.float64)):
+                cfg.override({field: float(x)})
+
+
+def _grounds(cfg: Config) -> bool:
+    """Whether the teacher of cfg.method grounds with probability epsilon (gacl_plr's is gacl's)."""
+    method = "gacl" if cfg.method == "gacl_plr" else cfg.method
+    return method in teacher_lib.TEACHER_METHODS and teacher_lib.teacher_switches(cfg.replace(method=method))[1]
+
+
+def _with_epsilon(curriculum_state: Any, epsilon: jax.Array) -> Any:
+    """The curriculum state with its teacher's grounding probability (gacl_plr: its teacher's)."""
+    if isinstance(curriculum_state, teacher_lib.TeacherState):
+        return curriculum_state.replace(epsilon=epsilon)
+    return curriculum_state.replace(teacher=curriculum_state.teacher.replace(epsilon=epsilon))
+
+
+def _student_config(cfg: Config, hparams: dict) -> ppo.PPOConfig:
+    """cfg.student with the swept `student.*` fields as traced numbers. The copy skips
+    PPOConfig.__post_init__ on purpose: it type-checks Python numbers, and `check_hparams`
+    checked these values where they were concrete."""
+    values = {k.split(".", 1)[1]: x for k, x in hparams.items() if k.startswith("student.")}
+    if not values:
+        return cfg.student
+    student = copy.copy(cfg.student)
+    for name, x in values.items():
+        object.__setattr__(student, name, x)
+    return student
+
+
+def make_train(cfg: Config, reference: Any = None, vae_params: Any = None, verbose: bool = False,
+               domain: domains.Domain | None = None) -> Callable:
+    """Build `train(key, hparams=None) -> TrainOutput` for `cfg`.
 
     reference:  the reference task set T_real (a task pytree with a leading axis); default: the
                 library's own generator (see `domains.default_reference`).
     vae_params: a trained task VAE; default: trained here on `reference` (methods that need one).
-    Also exposed: `train.init(key) -> TrainState`, `train.run(state, num_steps) -> (state,
-    metrics)` (num_steps static) for running the same scan in chunks, and `train.env`,
-    `train.curriculum`, `train.reference`, `train.network`.
+    domain:     a custom `domains.Domain` (env, reference tasks, difficulty) instead of cfg.env's,
+                e.g. over `envs.wrappers.TaskAdapter`; methods `domains.CUSTOM_METHODS` only.
+    hparams:    {SWEEPABLE field: float []}: values that replace cfg's for this run, traced, so
+                `jax.vmap(train)(keys, hparams)` sweeps them in one program (default: cfg's).
+    With `cfg.physics` on, the student env runs randomised physics (envs/randomisation.py).
+    Also exposed: `train.init(key, hparams=None) -> TrainState`, `train.run(state, num_steps)
+    -> (state, metrics)` (num_steps static) for running the same scan in chunks, and
+    `train.env`, `train.curriculum`, `train.reference`, `train.network`.
     """
-    domain = domains.make(cfg, reference)
-    env = domain.env
+    if domain is None:
+        domain = domains.make(cfg, reference)
+    else:
+        domains.check_custom(cfg, domain, reference)
+    env = randomisation.randomised(domain.env, cfg.physics)
     curriculum = methods.make_curriculum(cfg, domain, vae_params, verbose=verbose)
     network = networks.make_network(cfg.student, env.action_size)
     num_slots, num_steps = cfg.num_envs, cfg.rollout_steps
     agents_per_step = 2 if curriculum.needs_antagonist else 1
 
-    def init(key: jax.Array) -> TrainState:
+    def init(key: jax.Array, hparams: dict | None = None) -> TrainState:
+        hparams = dict(hparams or {})
+        check_hparams(cfg, hparams)
+        hparams = {k: jnp.asarray(x, jnp.float32) for k, x in hparams.items()}
         key = raw_key(key)
         key, k_s, k_a, k_c = jax.random.split(key, 4)
         student = ppo.init_agent(cfg.student, network, k_s, env.observation_size)
         antagonist = ppo.init_agent(cfg.student, network, k_a, env.observation_size) \
             if curriculum.needs_antagonist else None
+        cstate = curriculum.init(k_c)
+        if "curriculum.epsilon" in hparams:
+            cstate = _with_epsilon(cstate, hparams["curriculum.epsilon"])
         snapshot = jax.tree.map(lambda x: x[:NUM_SNAPSHOT_TASKS], domain.reference)
-        return TrainState(student=student, antagonist=antagonist, curriculum=curriculum.init(k_c), key=key,
-                          step=jnp.int32(0), nonfinite=jnp.float32(0.0), snapshot=snapshot)
+        return TrainState(student=student, antagonist=antagonist, curriculum=cstate, key=key,
+                          step=jnp.int32(0), nonfinite=jnp.float32(0.0), snapshot=snapshot, hparams=hparams)
 
     def outer_step(ts: TrainState, _) -> tuple[TrainState, dict]:
+        student_cfg = _student_config(cfg, ts.hparams)
         key, k_prop, k_reset, k_roll_s, k_roll_a, k_upd_s, k_upd_a, k_obs = jax.random.split(ts.key, 8)
         tasks, proposal = curriculum.propose(ts.curriculum, k_prop)
         first = jax.vmap(env.reset)(jax.random.split(k_reset, num_slots), tasks)
@@ -126,20 +208,20 @@ def make_train(cfg: Config, reference: Any = None, vae_params: Any = None, verbo
         slot_mask = getattr(proposal, "student_mask", None)
         policy_mask = None if slot_mask is None else jnp.broadcast_to(slot_mask, (num_steps, num_slots))
 
-        _, tr_s, last_s = ppo.rollout(cfg.student, network, ts.student, env, first, k_roll_s, num_steps)
+        _, tr_s, last_s = ppo.rollout(student_cfg, network, ts.student, env, first, k_roll_s, num_steps)
         ep_s = episodes_of(tr_s)
-        scores_s = regret.agent_scores(tr_s, last_s, cfg.student.gamma, cfg.student.gae_lambda)
-        student, m_s = ppo.update(cfg.student, network, ts.student, tr_s, last_s, k_upd_s, policy_mask=policy_mask)
+        scores_s = regret.agent_scores(tr_s, last_s, student_cfg.gamma, student_cfg.gae_lambda)
+        student, m_s = ppo.update(student_cfg, network, ts.student, tr_s, last_s, k_upd_s, policy_mask=policy_mask)
         metrics = episode_means(ep_s, "student")
         metrics.update({f"student/{k}": v for k, v in m_s.items()})
         nonfinite = jnp.maximum(ts.nonfinite, m_s["nonfinite"])
 
         antagonist, scores_a = ts.antagonist, scores_s
         if curriculum.needs_antagonist:
-            _, tr_a, last_a = ppo.rollout(cfg.student, network, ts.antagonist, env, first, k_roll_a, num_steps)
+            _, tr_a, last_a = ppo.rollout(student_cfg, network, ts.antagonist, env, first, k_roll_a, num_steps)
             ep_a = episodes_of(tr_a)
-            scores_a = regret.agent_scores(tr_a, last_a, cfg.student.gamma, cfg.student.gae_lambda)
-            antagonist, m_a = ppo.update(cfg.student, network, ts.antagonist, tr_a, last_a, k_upd_a,
+            scores_a = regret.agent_scores(tr_a, last_a, student_cfg.gamma, student_cfg.gae_lambda)
+            antagonist, m_a = ppo.update(student_cfg, network, ts.antagonist, tr_a, last_a, k_upd_a,
                                           policy_mask=policy_mask)
             metrics.update(episode_means(ep_a, "antagonist"))
             metrics.update({f"antagonist/{k}": v for k, v in m_a.items()})
@@ -161,14 +243,14 @@ def make_train(cfg: Config, reference: Any = None, vae_params: Any = None, verbo
         metrics["nonfinite"] = nonfinite
         new = TrainState(student=student, antagonist=antagonist, curriculum=cstate, key=key, step=ts.step + 1,
                          nonfinite=nonfinite,
-                         snapshot=jax.tree.map(lambda x: x[:NUM_SNAPSHOT_TASKS], tasks))
+                         snapshot=jax.tree.map(lambda x: x[:NUM_SNAPSHOT_TASKS], tasks), hparams=ts.hparams)
         return new, metrics
 
     def run(ts: TrainState, num_outer_steps: int) -> tuple[TrainState, dict]:
         return jax.lax.scan(outer_step, ts, None, length=num_outer_steps)
 
-    def train(key: jax.Array) -> TrainOutput:
-        state, metrics = run(init(key), cfg.num_outer_steps)
+    def train(key: jax.Array, hparams: dict | None = None) -> TrainOutput:
+        state, metrics = run(init(key, hparams), cfg.num_outer_steps)
         return TrainOutput(state=state, metrics=metrics)
 
     train.init, train.run = init, run

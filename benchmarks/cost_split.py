@@ -1,0 +1,175 @@
+"""Where the time of one outer step goes, and how far each part is from the card's limits.
+
+    python benchmarks/cost_split.py --env nav --envs 128 --rollout-steps 256 --json split.json
+
+Times each part of the loop as its own jitted sub-program (compiled first, then the median of
+`--repeats` calls, synchronised), on the same batch as the training loop:
+
+  physics        n_substeps vmapped mjx.step per env step (per-env heightfields), x T
+  env step       the whole env step (physics + LiDAR or height sampling + obs + reward +
+                 auto-reset), x T
+  sensing        nav: the LiDAR scans alone (2 per env step under vmap: this step's and the
+                 reset branch's), x T; quadruped: part of the env step (not split out)
+  policy         the student's forward pass (sample + value) on [B, obs], x T
+  ppo update     one student update over T x B transitions (GAE, epochs x minibatches)
+  vae decode     decoding B latents into valid tasks (gacl's proposal), once per outer step
+  outer step     `train.run(state, 1)` of gacl and of base: the whole loop, for the shares
+
+For each part it reports XLA's cost analysis of the compiled program (FLOPs and bytes accessed)
+and the achieved rates beside the card's limits, measured in the same run: an f32 and a bf16
+matmul (8192^3) and a large device copy (bytes/s). Shares are of the gacl outer step; parts
+overlap (policy and sensing run inside the env-step rollout), so the shares are estimates.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+sys.path.insert(0, __file__.rsplit("/", 1)[0])
+from env_throughput import per_task_models, physics_rollout, sample_tasks  # noqa: E402
+
+
+def _time(compiled, *args, repeats: int) -> float:
+    jax.block_until_ready(compiled(*args))
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(compiled(*args))
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times)
+
+
+def measure(name: str, fn, *args, repeats: int, calls_per_outer: float = 1.0) -> dict:
+    """Compile jit(fn) on args, time it; FLOPs / bytes from XLA's cost analysis."""
+    t0 = time.perf_counter()
+    compiled = jax.jit(fn).lower(*args).compile()
+    compile_s = time.perf_counter() - t0
+    seconds = _time(compiled, *args, repeats=repeats)
+    cost = compiled.cost_analysis()
+    cost = cost[0] if isinstance(cost, (list, tuple)) else (cost or {})
+    flops, nbytes = float(cost.get("flops", np.nan)), float(cost.get("bytes accessed", np.nan))
+    return {"part": name, "compile_s": compile_s, "seconds": seconds, "per_outer_s": seconds * calls_per_outer,
+            "flops": flops, "bytes": nbytes, "flops_per_s": flops / seconds, "bytes_per_s": nbytes / seconds}
+
+
+def card_limits(repeats: int) -> dict:
+    """Measured peak rates: matmul FLOP/s in f32 and bf16, device copy bytes/s."""
+    out = {}
+    n = 8192 if jax.default_backend() == "gpu" else 1024
+    for dtype in (jnp.float32, jnp.bfloat16):
+        a = jnp.ones((n, n), dtype)
+        f = jax.jit(lambda x: x @ x).lower(a).compile()
+        out[f"matmul_{jnp.dtype(dtype).name}_flops_per_s"] = 2 * n ** 3 / _time(f, a, repeats=repeats)
+    x = jnp.ones((2 ** 28 if jax.default_backend() == "gpu" else 2 ** 24,), jnp.float32)
+    f = jax.jit(lambda x: x * 1.0001).lower(x).compile()
+    out["copy_bytes_per_s"] = 2 * x.nbytes / _time(f, x, repeats=repeats)
+    return out
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--env", choices=("nav", "quadruped"), default="nav")
+    p.add_argument("--envs", type=int, default=128)
+    p.add_argument("--rollout-steps", type=int, default=256)
+    p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--preset", default="paper", help="sizes of the networks and the VAE")
+    p.add_argument("--json", default=None)
+    args = p.parse_args(argv)
+
+    import gacl_jax as gj
+    from gacl_jax import domains
+    from gacl_jax.agents import networks, ppo
+    from gacl_jax.experiment import over_seeds
+
+    B, T = args.envs, args.rollout_steps
+    key = jax.random.PRNGKey(0)
+    cfg = gj.Config.preset(args.env, args.preset, method="gacl", num_envs=B, rollout_steps=T, num_outer_steps=1)
+    env = domains.make_env(cfg)
+    tasks = sample_tasks(env, key, B)
+    state = jax.jit(jax.vmap(env.reset))(jax.random.split(key, B), tasks)
+    rows = []
+
+    leaves, model_of = per_task_models(env, tasks)
+    physics = physics_rollout(env, model_of, T)
+    rows.append(measure("physics", lambda l, d, k: physics(l, d, k).qpos, leaves, state.data, key, repeats=args.repeats))
+
+    network = networks.make_network(cfg.student, env.action_size)
+    agent = ppo.init_agent(cfg.student, network, key, env.observation_size)
+
+    def env_steps(s, k):
+        def body(s, k):
+            a = jax.random.uniform(k, (B, env.action_size), minval=-1.0, maxval=1.0)
+            return jax.vmap(env.step)(s, a), None
+        return jax.lax.scan(body, s, jax.random.split(k, T))[0].obs
+
+    rows.append(measure("env step", env_steps, state, key, repeats=args.repeats))
+    if args.env == "nav":
+        from gacl_jax.envs import lidar
+
+        scenes = jax.jit(jax.vmap(env.scene))(tasks.grid)
+        poses = state.data.qpos[:, :3]
+
+        def scans(scenes, poses):
+            def body(c, i):
+                r = jax.vmap(lambda s, q: lidar.scan(s, q + 0.001 * i, env.config.lidar_range))(scenes, poses)
+                return c + r.sum(), None
+            return jax.lax.scan(body, 0.0, jnp.arange(2 * T, dtype=jnp.float32))[0]
+
+        rows.append(measure("sensing (2 LiDAR scans per env step)", scans, scenes, poses, repeats=args.repeats))
+
+    def policy(agent, obs, k):
+        def body(c, k):
+            a, lp, v = ppo.act(cfg.student, network, agent, obs, k)
+            return c + a.sum() + lp.sum() + v.sum(), None
+        return jax.lax.scan(body, 0.0, jax.random.split(k, T))[0]
+
+    rows.append(measure("policy", policy, agent, state.obs, key, repeats=args.repeats))
+
+    _, transitions, last_value = jax.jit(lambda a, s, k: ppo.rollout(cfg.student, network, a, env, s, k, T))(
+        agent, state, key)
+    rows.append(measure("ppo update", lambda a, t, v, k: ppo.update(cfg.student, network, a, t, v, k)[0].params,
+                        agent, transitions, last_value, key, repeats=args.repeats))
+
+    for method in ("gacl", "base"):
+        mcfg = cfg.override({"method": method})
+        train = gj.make_train(mcfg)
+        if method == "gacl":
+            from gacl_jax.curriculum.methods import task_vae
+
+            decode, _ = task_vae(mcfg, domains.make(mcfg).reference)  # the cached VAE make_train used
+            z = jax.random.normal(key, (B, mcfg.vae.latent_dim))
+            rows.append(measure("vae decode", lambda z, k: jax.tree.leaves(decode(z, k)), z, key, repeats=args.repeats))
+        s = jax.jit(over_seeds(train.init, 1))(jax.random.split(key, 1))
+        rows.append(measure(f"outer step ({method})", lambda s: over_seeds(lambda x: train.run(x, 1), 1)(s)[1],
+                            s, repeats=args.repeats))
+
+    limits = card_limits(args.repeats)
+    outer = next(r for r in rows if r["part"] == "outer step (gacl)")["per_outer_s"]
+    print(f"# {jax.devices()[0].device_kind} ({jax.default_backend()}), jax {jax.__version__}, {args.env}, "
+          f"B={B}, T={T}; limits: f32 matmul {limits['matmul_float32_flops_per_s'] / 1e12:.1f} TFLOP/s, bf16 "
+          f"{limits['matmul_bfloat16_flops_per_s'] / 1e12:.1f} TFLOP/s, copy {limits['copy_bytes_per_s'] / 1e9:.0f} GB/s")
+    print(f"{'part':40s} {'compile s':>9s} {'s/outer':>9s} {'share':>6s} {'GFLOP':>9s} {'GB':>8s} "
+          f"{'% f32 peak':>10s} {'% copy bw':>9s}")
+    for r in rows:
+        r["share_of_gacl_outer"] = r["per_outer_s"] / outer
+        r["flops_vs_f32_peak"] = r["flops_per_s"] / limits["matmul_float32_flops_per_s"]
+        r["bytes_vs_copy_bw"] = r["bytes_per_s"] / limits["copy_bytes_per_s"]
+        print(f"{r['part']:40s} {r['compile_s']:9.1f} {r['per_outer_s']:9.4f} {100 * r['share_of_gacl_outer']:5.1f}% "
+              f"{r['flops'] / 1e9:9.2f} {r['bytes'] / 1e9:8.3f} {100 * r['flops_vs_f32_peak']:9.2f}% "
+              f"{100 * r['bytes_vs_copy_bw']:8.2f}%")
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump({"device": jax.devices()[0].device_kind, "env": args.env, "num_envs": B, "rollout_steps": T,
+                       "limits": limits, "parts": rows}, f, indent=2)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
