@@ -68,6 +68,8 @@ class Config:
                 v.require(isinstance(value, expected), f.name, f"must be a {expected.__name__}, got {type(value).__name__}")
         check_batch(self.student, self.rollout_steps, self.num_envs, "student")
         check_batch(self.teacher, self.curriculum.teacher_horizon, self.num_envs, "teacher")
+        v.require(self.teacher.recurrent == "none", "teacher.recurrent",
+                  f"must be 'none': the teacher reads its history window directly, got {self.teacher.recurrent!r}")
         if self.env == "nav":
             # the velocity actuators' time constant is mass / gain: its shortest randomised value
             # must still hold the substep that NavEnvConfig checks against the nominal one

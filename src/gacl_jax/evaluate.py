@@ -50,24 +50,31 @@ def _task_bytes(tasks: Any) -> list[bytes]:
     return [row.tobytes() for row in arr.reshape(arr.shape[0], -1)]
 
 
-def run_episodes(env, act_fn, tasks: Any, key: jax.Array, episode_length: int) -> dict:
+def run_episodes(env, act_fn, tasks: Any, key: jax.Array, episode_length: int, hidden: Any = None) -> dict:
     """One episode per task (leading axis [n]) with actions `act_fn(states [n], key) -> [n, A]`;
     returns the env's episode metrics [n] of the first episode each env finishes (the time
-    limit guarantees one)."""
+    limit guarantees one). With `hidden` (a recurrent policy's initial state, leading axis [n]),
+    `act_fn(states, hidden, key) -> (actions, hidden)`, the state zeroed after every done."""
     n = jax.tree.leaves(tasks)[0].shape[0]
     k_reset, k_act = jax.random.split(key)
     state = jax.vmap(env.reset)(jax.random.split(k_reset, n), tasks)
 
     def step(carry, step_key):
-        state, finished, recorded = carry
-        state = jax.vmap(env.step)(state, act_fn(state, step_key))
+        state, hidden, finished, recorded = carry
+        if hidden is None:
+            action = act_fn(state, step_key)
+        else:
+            action, hidden = act_fn(state, hidden, step_key)
+        state = jax.vmap(env.step)(state, action)
+        hidden = jax.tree.map(lambda h: jnp.where((state.done > 0).reshape((n,) + (1,) * (h.ndim - 1)), 0.0, h),
+                              hidden)
         first_end = (state.done > 0) & ~finished
         recorded = jax.tree.map(lambda r, m: jnp.where(first_end, m, r), recorded, state.metrics)
-        return (state, finished | first_end, recorded), None
+        return (state, hidden, finished | first_end, recorded), None
 
     recorded = jax.tree.map(jnp.zeros_like, state.metrics)
-    (state, finished, recorded), _ = jax.lax.scan(step, (state, jnp.zeros(n, bool), recorded),
-                                                  jax.random.split(k_act, episode_length))
+    (state, _, finished, recorded), _ = jax.lax.scan(step, (state, hidden, jnp.zeros(n, bool), recorded),
+                                                     jax.random.split(k_act, episode_length))
     recorded["finished"] = finished.astype(jnp.float32)
     return recorded
 
@@ -128,6 +135,15 @@ def evaluate_student(cfg: Config, student: Any, key: jax.Array, seed_axis: bool,
     episode_length = env.config.episode_length
 
     def one_seed(agent_state, k):
+        if network.is_recurrent:
+            def act_fn(states, hidden, _):
+                action, _, _, hidden = ppo.act(cfg.student, network, agent_state, states.obs, k, deterministic=True,
+                                               hidden=hidden)
+                return action, hidden
+
+            n = jax.tree.leaves(tasks)[0].shape[0]
+            return _summarise(run_episodes(env, act_fn, tasks, k, episode_length, network.zero_hidden((n,))))
+
         def act_fn(states, _):
             return ppo.act(cfg.student, network, agent_state, states.obs, k, deterministic=True)[0]
 

@@ -22,6 +22,7 @@ from gacl_jax import validation as v
 from gacl_jax.agents.networks import ACTIVATIONS, ActorCritic
 
 _VAR_EPS = 1e-8  # added to the running variance before the square root
+RECURRENT = ("none", "gru")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -30,7 +31,9 @@ class PPOConfig:
 
     anneal_lr decays the learning rate linearly to 0 over `anneal_updates` calls of `update`
     (each is update_epochs * num_minibatches optimiser steps). Observations are normalised by
-    running statistics and clipped to +-obs_clip when normalize_obs.
+    running statistics and clipped to +-obs_clip when normalize_obs. recurrent="gru" puts a GRU of
+    recurrent_size units in the network (networks.ActorCritic): the rollout carries its hidden
+    state, and the update re-runs it over each env's window, minibatches splitting the envs.
     """
 
     learning_rate: float = 3e-4
@@ -51,6 +54,8 @@ class PPOConfig:
     anneal_lr: bool = False
     anneal_updates: int = 0
     obs_clip: float = 10.0
+    recurrent: str = "none"
+    recurrent_size: int = 128
 
     def __post_init__(self):
         v.positive("learning_rate", self.learning_rate)
@@ -75,10 +80,18 @@ class PPOConfig:
         v.require(not self.anneal_lr or self.anneal_updates > 0, "anneal_updates",
                   "must be > 0 when anneal_lr is on (the number of update calls to anneal over)")
         v.positive("obs_clip", self.obs_clip)
+        v.one_of("recurrent", self.recurrent, RECURRENT)
+        v.positive("recurrent_size", self.recurrent_size, integer=True)
 
 
 def check_batch(cfg: PPOConfig, num_steps: int, num_envs: int, field_prefix: str = "ppo") -> None:
-    """Raise ConfigError naming `{field_prefix}.num_minibatches` unless it divides num_steps * num_envs."""
+    """Raise ConfigError naming `{field_prefix}.num_minibatches` unless it divides num_steps * num_envs
+    (recurrent: num_envs, since minibatches split the envs)."""
+    if cfg.recurrent != "none":
+        v.require(num_envs % cfg.num_minibatches == 0, f"{field_prefix}.num_minibatches",
+                  f"must divide num_envs = {num_envs} (a recurrent agent's minibatches split the envs), "
+                  f"got {cfg.num_minibatches}")
+        return
     batch = num_steps * num_envs
     v.require(batch % cfg.num_minibatches == 0, f"{field_prefix}.num_minibatches",
               f"must divide the batch of num_steps * num_envs = {num_steps} * {num_envs} = {batch}, "
@@ -114,7 +127,9 @@ class Transition:
     [T, B, act] (unclipped sample), log_prob, value, reward, terminated, truncated (float32 {0,1};
     done = terminated or truncated), bootstrap_value (critic of the final observation where
     truncated, ignored elsewhere): [T, B]. env_metrics: the env's `State.metrics` after each step
-    (dict of [T, B]; where done, the statistics of the episode that just ended)."""
+    (dict of [T, B]; where done, the statistics of the episode that just ended). hidden
+    (recurrent only, else None): the hidden state [T, B, H] the policy acted from at each step
+    (zero at episode starts)."""
 
     obs: jax.Array
     action: jax.Array
@@ -125,13 +140,25 @@ class Transition:
     truncated: jax.Array
     bootstrap_value: jax.Array
     env_metrics: dict = struct.field(default_factory=dict)
+    hidden: Any = None
+
+
+@struct.dataclass
+class RolloutState:
+    """A recurrent agent's side of a rollout: env_state (batched env State [B]) and the hidden
+    state hidden [B, H] the policy acts from at the next step."""
+
+    env_state: Any
+    hidden: jax.Array
 
 
 @struct.dataclass
 class LossBatch:
     """The samples one PPO loss sees, leading axis [N]: obs (normalised) [N, obs], action
     [N, act], log_prob, value (behaviour policy and critic), advantage, target (value target),
-    policy_mask ({0,1}: 0 drops the sample from the policy and entropy terms): [N]."""
+    policy_mask ({0,1}: 0 drops the sample from the policy and entropy terms): [N].
+    Recurrent: N env windows, every field [N, T, ...], plus hidden [N, H] (the state at the
+    window start) and reset [N, T] ({0,1}: 1 where the previous step ended an episode)."""
 
     obs: jax.Array
     action: jax.Array
@@ -140,6 +167,8 @@ class LossBatch:
     advantage: jax.Array
     target: jax.Array
     policy_mask: jax.Array
+    hidden: Any = None
+    reset: Any = None
 
 
 # ---- observation statistics -----------------------------------------------------------------
@@ -189,26 +218,40 @@ def make_optimizer(cfg: PPOConfig) -> optax.GradientTransformation:
 def init_agent(cfg: PPOConfig, network: ActorCritic, key: jax.Array, obs_size: int) -> AgentState:
     """Fresh parameters, optimiser state and empty observation statistics."""
     v.positive("obs_size", obs_size, integer=True)
-    params = network.init(key, jnp.zeros((obs_size,), jnp.float32))
+    obs = jnp.zeros((obs_size,), jnp.float32)
+    params = network.init(key, obs, network.zero_hidden()) if network.is_recurrent else network.init(key, obs)
     return AgentState(params=params, opt_state=make_optimizer(cfg).init(params), obs_stats=init_stats(obs_size),
                       updates=jnp.zeros((), jnp.int32))
 
 
+def _apply(cfg: PPOConfig, network: ActorCritic, agent_state: AgentState, obs: jax.Array, hidden):
+    """The network on normalised obs: (dist, value) or, recurrent, (dist, value, hidden)."""
+    v.require((hidden is not None) == network.is_recurrent, "hidden",
+              "must be given (a [..., recurrent_size] array) exactly when the network is recurrent")
+    obs = normalize(cfg, agent_state.obs_stats, obs)
+    if network.is_recurrent:
+        return network.apply(agent_state.params, obs, hidden)
+    return network.apply(agent_state.params, obs)
+
+
 def act(cfg: PPOConfig, network: ActorCritic, agent_state: AgentState, obs: jax.Array, key: jax.Array,
-        deterministic: bool = False) -> tuple[jax.Array, jax.Array, jax.Array]:
+        deterministic: bool = False, hidden: jax.Array | None = None) -> tuple[jax.Array, ...]:
     """obs [..., obs] (raw) -> (action [..., act], log_prob [...], value [...]). The action is a
-    sample of the Gaussian (its mean when `deterministic`), unclipped."""
-    dist, val = network.apply(agent_state.params, normalize(cfg, agent_state.obs_stats, obs))
+    sample of the Gaussian (its mean when `deterministic`), unclipped. A recurrent network also
+    takes hidden [..., H] (reset by the caller at episode starts) and returns the next hidden
+    state as a fourth output."""
+    dist, val, *next_hidden = _apply(cfg, network, agent_state, obs, hidden)
     if deterministic:
         action = dist.mode()
-        return action, dist.log_prob(action), val
+        return action, dist.log_prob(action), val, *next_hidden
     action, log_prob = dist.sample_and_log_prob(seed=key)
-    return action, log_prob, val
+    return action, log_prob, val, *next_hidden
 
 
-def value(cfg: PPOConfig, network: ActorCritic, agent_state: AgentState, obs: jax.Array) -> jax.Array:
-    """obs [..., obs] (raw) -> the critic's value [...]."""
-    return network.apply(agent_state.params, normalize(cfg, agent_state.obs_stats, obs))[1]
+def value(cfg: PPOConfig, network: ActorCritic, agent_state: AgentState, obs: jax.Array,
+          hidden: jax.Array | None = None) -> jax.Array:
+    """obs [..., obs] (raw) (recurrent: and hidden [..., H]) -> the critic's value [...]."""
+    return _apply(cfg, network, agent_state, obs, hidden)[1]
 
 
 def rollout(cfg: PPOConfig, network: ActorCritic, agent_state: AgentState, env, env_state, key: jax.Array,
@@ -218,23 +261,36 @@ def rollout(cfg: PPOConfig, network: ActorCritic, agent_state: AgentState, env, 
     env follows envs/base.py (auto-reset; State.done, info['truncation'], info['final_obs']).
     Returns (env_state after the last step, Transition [T, B], last_value [B] = critic of the
     last observation, to bootstrap the cut at the end of the rollout).
+
+    Recurrent network: env_state is a RolloutState (to continue a rollout) or a batched env
+    State of fresh episodes (the hidden state starts at zeros), and the first output is the
+    RolloutState after the last step. The hidden state is reset to zeros after every done.
     """
     v.positive("num_steps", num_steps, integer=True)
-    chex.assert_rank(env_state.obs, 2, custom_message="rollout: env_state.obs must be batched [B, obs]")
+    if network.is_recurrent and not isinstance(env_state, RolloutState):
+        env_state = RolloutState(env_state, network.zero_hidden(env_state.obs.shape[:1]))
+    state = env_state.env_state if network.is_recurrent else env_state
+    chex.assert_rank(state.obs, 2, custom_message="rollout: env_state.obs must be batched [B, obs]")
 
-    def step(state, step_key):
-        action, log_prob, val = act(cfg, network, agent_state, state.obs, step_key)
+    def step(carry, step_key):
+        state, hidden = (carry.env_state, carry.hidden) if network.is_recurrent else (carry, None)
+        action, log_prob, val, *next_hidden = act(cfg, network, agent_state, state.obs, step_key, hidden=hidden)
+        next_hidden = next_hidden[0] if network.is_recurrent else None
         next_state = jax.vmap(env.step)(state, action)
         done = next_state.done.astype(jnp.float32)
         truncated = done * next_state.info["truncation"].astype(jnp.float32)
         transition = Transition(
             obs=state.obs, action=action, log_prob=log_prob, value=val,
             reward=next_state.reward.astype(jnp.float32), terminated=done - truncated, truncated=truncated,
-            bootstrap_value=value(cfg, network, agent_state, next_state.info["final_obs"]),
-            env_metrics=next_state.metrics)
+            bootstrap_value=value(cfg, network, agent_state, next_state.info["final_obs"], next_hidden),
+            env_metrics=next_state.metrics, hidden=hidden)
+        if network.is_recurrent:
+            next_state = RolloutState(next_state, jnp.where(done[:, None] > 0, 0.0, next_hidden))
         return next_state, transition
 
     env_state, transitions = jax.lax.scan(step, env_state, jax.random.split(key, num_steps))
+    if network.is_recurrent:
+        return env_state, transitions, value(cfg, network, agent_state, env_state.env_state.obs, env_state.hidden)
     return env_state, transitions, value(cfg, network, agent_state, env_state.obs)
 
 
@@ -270,8 +326,11 @@ def gae(rewards: jax.Array, values: jax.Array, terminated: jax.Array, truncated:
 def ppo_loss(cfg: PPOConfig, network: ActorCritic, params, batch: LossBatch) -> tuple[jax.Array, dict]:
     """Clipped surrogate (over policy_mask) + vf_coef * (clipped) value loss (over all samples)
     - ent_coef * entropy (over policy_mask). Returns (total [], dict of float32 [] terms)."""
-    dist, new_value = network.apply(params, batch.obs)
-    log_prob = dist.log_prob(batch.action)
+    if network.is_recurrent:
+        log_prob, entropy_all, new_value = _unroll(network, params, batch)
+    else:
+        dist, new_value = network.apply(params, batch.obs)
+        log_prob, entropy_all = dist.log_prob(batch.action), dist.entropy()
     log_ratio = log_prob - batch.log_prob
     ratio = jnp.exp(log_ratio)
     mask = batch.policy_mask
@@ -283,7 +342,7 @@ def ppo_loss(cfg: PPOConfig, network: ActorCritic, params, batch: LossBatch) -> 
     surrogate = jnp.minimum(ratio * batch.advantage,
                             jnp.clip(ratio, 1.0 - cfg.clip_eps, 1.0 + cfg.clip_eps) * batch.advantage)
     policy_loss = -masked_mean(surrogate)
-    entropy = masked_mean(dist.entropy())
+    entropy = masked_mean(entropy_all)
 
     value_error = jnp.square(new_value - batch.target)
     if cfg.clip_value:
@@ -299,6 +358,21 @@ def ppo_loss(cfg: PPOConfig, network: ActorCritic, params, batch: LossBatch) -> 
         "approx_kl": masked_mean((ratio - 1.0) - log_ratio),
         "clip_frac": masked_mean((jnp.abs(ratio - 1.0) > cfg.clip_eps).astype(jnp.float32)),
     }
+
+
+def _unroll(network: ActorCritic, params, batch: LossBatch) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """Re-run the recurrence over N env windows (batch fields [N, T, ...], hidden [N, H]), resetting
+    the hidden state where batch.reset: (log_prob of batch.action, entropy, value), each [N, T]."""
+
+    def step(hidden, x):
+        obs, action, reset = x
+        hidden = jnp.where(reset[:, None] > 0, 0.0, hidden)
+        dist, val, hidden = network.apply(params, obs, hidden)
+        return hidden, (dist.log_prob(action), dist.entropy(), val)
+
+    time_major = jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), (batch.obs, batch.action, batch.reset))
+    _, out = jax.lax.scan(step, batch.hidden, time_major)
+    return jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), out)
 
 
 def _normalize_advantages(advantages: jax.Array, mask: jax.Array) -> jax.Array:
@@ -327,7 +401,8 @@ def _check_transitions(transitions: Transition, last_value: jax.Array, policy_ma
 def update(cfg: PPOConfig, network: ActorCritic, agent_state: AgentState, transitions: Transition,
            last_value: jax.Array, key: jax.Array, policy_mask: jax.Array | None = None) -> tuple[AgentState, dict]:
     """One PPO update from a rollout: GAE -> advantage normalisation -> update_epochs passes of
-    num_minibatches shuffled minibatches of the T*B samples.
+    num_minibatches shuffled minibatches of the T*B samples (recurrent network: of the B env
+    windows, the recurrence re-run over each from transitions.hidden[0]).
 
     The loss normalises observations with the statistics that collected them (so the first
     ratio is exactly 1); the statistics then absorb transitions.obs (when cfg.normalize_obs).
@@ -340,7 +415,12 @@ def update(cfg: PPOConfig, network: ActorCritic, agent_state: AgentState, transi
     """
     _check_transitions(transitions, last_value, policy_mask, agent_state.obs_stats.mean.shape[0])
     num_steps, num_envs = transitions.reward.shape
+    v.require(network.is_recurrent == (cfg.recurrent != "none"), "recurrent",
+              f"is {cfg.recurrent!r} but the network has recurrent_size={network.recurrent_size}")
     check_batch(cfg, num_steps, num_envs)
+    if network.is_recurrent:
+        chex.assert_shape(transitions.hidden, (num_steps, num_envs, network.recurrent_size),
+                          custom_message="update: transitions.hidden must be [T, B, recurrent_size]")
     t = transitions
     advantages, returns = gae(t.reward, t.value, t.terminated, t.truncated, t.bootstrap_value, last_value,
                               cfg.gamma, cfg.gae_lambda)
@@ -349,8 +429,15 @@ def update(cfg: PPOConfig, network: ActorCritic, agent_state: AgentState, transi
         advantages = _normalize_advantages(advantages, mask)
     batch = LossBatch(obs=normalize(cfg, agent_state.obs_stats, t.obs), action=t.action, log_prob=t.log_prob,
                       value=t.value, advantage=advantages, target=returns, policy_mask=mask)
-    size = num_steps * num_envs
-    batch = jax.tree.map(lambda x: x.reshape((size,) + x.shape[2:]), batch)
+    if network.is_recurrent:
+        # env-major windows [B, T, ...]; the recurrence restarts at zeros after every done
+        done = t.terminated + t.truncated
+        reset = jnp.concatenate([jnp.zeros_like(done[:1]), done[:-1]], axis=0)
+        batch = jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), batch.replace(reset=reset))
+        batch, size = batch.replace(hidden=t.hidden[0]), num_envs
+    else:
+        size = num_steps * num_envs
+        batch = jax.tree.map(lambda x: x.reshape((size,) + x.shape[2:]), batch)
 
     tx = make_optimizer(cfg)
     grad_fn = jax.value_and_grad(functools.partial(ppo_loss, cfg, network), has_aux=True)
