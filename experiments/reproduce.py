@@ -23,6 +23,7 @@ import argparse
 import csv
 import json
 import pathlib
+import shutil
 import sys
 
 import jax
@@ -52,18 +53,23 @@ def parse_args(argv=None):
     p.add_argument("--video-steps", type=int, default=120, help="most frames of each rollout video")
     p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE", help="override for every run")
     p.add_argument("--out", default="results")
+    p.add_argument("--overwrite", action="store_true", help="replace run folders already under --out")
     return p.parse_args(argv)
 
 
 def train_and_evaluate(env: str, method: str, args, out: pathlib.Path) -> dict:
-    """One method's run folder (trained unless it already holds a finished run) and its
-    evaluation; returns {'cfg', 'evaluation', 'metrics'}."""
+    """Train one method into out/<env>/<method> (an existing folder is an error unless
+    --overwrite replaces it) and evaluate it; returns {'cfg', 'evaluation', 'metrics', ...}."""
     import gacl_jax as gj
     from gacl_jax import experiment
 
     overrides = dict(item.split("=", 1) for item in args.set)
     cfg = gj.Config.preset(env, args.preset, method=method, **overrides)
     folder = out / env / method
+    if folder.exists():
+        if not args.overwrite:
+            raise SystemExit(f"{folder} exists: pass --overwrite to replace it, or another --out")
+        shutil.rmtree(folder)
     print(f"== {env} / {method}: {cfg.num_envs} envs x {cfg.rollout_steps} steps x {cfg.num_outer_steps} "
           f"outer steps, {args.seeds} seed(s)", flush=True)
     result = experiment.run(cfg, folder, seeds=args.seeds, chunk=max(1, cfg.num_outer_steps // 4),

@@ -53,6 +53,14 @@ def test_run_folder_holds_what_a_rerun_needs(base_run):
     assert (out / experiment.POLICY_DIR).is_dir() and (out / experiment.CHECKPOINT_DIR).is_dir()
 
 
+def test_run_refuses_a_folder_that_holds_a_run(base_run):
+    out, _ = base_run
+    before = (out / experiment.METRICS_FILE).read_text()
+    with pytest.raises(FileExistsError, match="already holds a run"):
+        experiment.run(_cfg(), out, chunk=1, progress=False)
+    assert (out / experiment.METRICS_FILE).read_text() == before  # nothing overwritten
+
+
 def test_resume_ends_where_an_unstopped_run_ends(base_run, tmp_path):
     out, result = base_run
     stopped = tmp_path / "stopped"

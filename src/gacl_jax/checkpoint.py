@@ -1,9 +1,11 @@
 """Checkpoints with orbax: atomic saves, a kept history, clear errors on bad folders.
 
 Orbax writes each step into a temporary folder and renames it only once complete, so a save
-that dies half-way leaves the previous checkpoint untouched; `keep` > 1 keeps older steps as
-well. A checkpoint folder holds the train state (a pytree of arrays) and JSON metadata (the
-resolved config, the package version, the step).
+that dies half-way leaves the previous checkpoint untouched (a failed save raises
+`CheckpointError`; the leftover temporary folder is ignored and replaced by the next save);
+`keep` > 1 keeps older steps as well. Steps only grow: saving a step at or below the newest one
+is an error, never a silent skip (orbax's default). A checkpoint folder holds the train state
+(a pytree of arrays) and JSON metadata (the resolved config, the package version, the step).
 """
 from __future__ import annotations
 
@@ -27,12 +29,24 @@ def _manager(directory: str | os.PathLike, keep: int = 3, create: bool = True) -
 
 
 def save(directory: str | os.PathLike, step: int, state: Any, metadata: dict | None = None, keep: int = 3) -> None:
-    """Write `state` (a pytree of arrays) and `metadata` (JSON-able) as checkpoint `step`."""
+    """Write `state` (a pytree of arrays) and `metadata` (JSON-able) as checkpoint `step`.
+
+    Raises `CheckpointError` when `step` is not above the newest checkpoint in `directory`, or
+    when writing fails (the checkpoints already there stay intact and restorable)."""
     state = jax.device_get(state)
+    step = int(step)
     with _manager(directory, keep) as mngr:
-        mngr.save(int(step), args=ocp.args.Composite(state=ocp.args.StandardSave(state),
-                                                     meta=ocp.args.JsonSave(metadata or {})))
-        mngr.wait_until_finished()
+        newest = mngr.latest_step()
+        if newest is not None and step <= newest:
+            raise CheckpointError(f"checkpoint folder {directory} already holds step {newest}; cannot save step {step} "
+                                  "(a folder of another run? resume it, or use a new folder)")
+        try:
+            mngr.save(step, args=ocp.args.Composite(state=ocp.args.StandardSave(state),
+                                                    meta=ocp.args.JsonSave(metadata or {})))
+            mngr.wait_until_finished()
+        except Exception as e:  # orbax and the file system raise many types
+            raise CheckpointError(f"saving checkpoint step {step} in {directory} failed ({type(e).__name__}: {e}); "
+                                  f"the checkpoints there before it are intact") from e
 
 
 def steps(directory: str | os.PathLike) -> list[int]:
@@ -63,10 +77,13 @@ def restore(directory: str | os.PathLike, template: Any, step: int | None = None
     """
     step = _pick_step(directory, step)
     abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, jax.device_get(template))
+    # Arrays come back as stored (RestoreArgs without a dtype): orbax would otherwise cast them
+    # to the template's dtypes silently, and `_check_matches` could not see the difference.
+    as_stored = jax.tree.map(lambda _: ocp.RestoreArgs(restore_type=np.ndarray), abstract)
     try:
         with _manager(directory, create=False) as mngr:
-            out = mngr.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract),
-                                                             meta=ocp.args.JsonRestore()))
+            out = mngr.restore(step, args=ocp.args.Composite(
+                state=ocp.args.PyTreeRestore(item=abstract, restore_args=as_stored), meta=ocp.args.JsonRestore()))
     except Exception as e:
         raise CheckpointError(
             f"checkpoint {directory} step {step} cannot be restored: {type(e).__name__}: {e}. "
@@ -91,12 +108,13 @@ def _pick_step(directory, step):
 
 
 def _check_matches(template, restored, directory, step):
-    t_leaves, t_def = jax.tree.flatten(template)
-    r_leaves, r_def = jax.tree.flatten(restored)
+    t_leaves, t_def = jax.tree_util.tree_flatten_with_path(template)
+    r_leaves, r_def = jax.tree_util.tree_flatten_with_path(restored)
     if t_def != r_def:
         raise CheckpointError(f"checkpoint {directory} step {step} has another structure than expected")
-    for i, (a, b) in enumerate(zip(t_leaves, r_leaves)):
+    for (path, a), (_, b) in zip(t_leaves, r_leaves):
         if np.shape(a) != np.shape(b) or np.asarray(a).dtype != np.asarray(b).dtype:
             raise CheckpointError(
-                f"checkpoint {directory} step {step}: leaf {i} is {np.asarray(b).dtype}{list(np.shape(b))}, "
-                f"expected {np.asarray(a).dtype}{list(np.shape(a))} (a checkpoint of another config?)")
+                f"checkpoint {directory} step {step}: {jax.tree_util.keystr(path) or 'the state'} is "
+                f"{np.asarray(b).dtype}{list(np.shape(b))}, expected {np.asarray(a).dtype}{list(np.shape(a))} "
+                "(a checkpoint of another config?)")

@@ -81,7 +81,12 @@ def make_env(cfg: Config) -> envs.Env:
 
 
 def make(cfg: Config, reference: Any = None) -> Domain:
-    """The domain of `cfg.env`, with `reference` (default: generated with a fixed seed)."""
+    """The domain of `cfg.env`, with `reference` (default: generated with a fixed seed; a user's
+    set is checked by `tasks.reference.check_reference`: TaskError names what is wrong)."""
+    if reference is not None:
+        from gacl_jax.tasks import reference as ref_lib
+
+        reference = ref_lib.check_reference(cfg, reference)
     if cfg.env == "nav":
         from gacl_jax.tasks import barn
 

@@ -75,6 +75,9 @@ def run(cfg: Config, out_dir: str | pathlib.Path, seeds: int = 1, seed: int = 0,
     """
     out = pathlib.Path(out_dir)
     sweep = check_sweep(cfg, sweep)
+    if checkpoint.steps(out / CHECKPOINT_DIR):
+        raise FileExistsError(f"{out} already holds a run with checkpoints: continue it with resume / --resume, "
+                              "or train into a new folder")
     out.mkdir(parents=True, exist_ok=True)
     save_run_config(out, cfg, seeds, seed, chunk, checkpoint_every, reference_path, sweep)
     (out / METRICS_FILE).unlink(missing_ok=True)
@@ -186,7 +189,8 @@ def _loop(cfg, out, seeds, seed, chunk, checkpoint_every, reference, progress, t
 
 def over_seeds(fn, seeds: int):
     """fn over a leading seed axis: `jax.vmap` for several seeds; for one seed the plain function
-    with the axis added (same numbers, and it avoids a hang of vmapped runs seen on the CPU)."""
+    with the axis added (exactly the numbers of an unbatched `train`, in a program without the
+    batching)."""
     if seeds > 1:
         return jax.vmap(fn)
 
@@ -359,7 +363,11 @@ def load_agents(out_dir: str | pathlib.Path) -> tuple[Config, Any]:
 def load_policy(out_dir: str | pathlib.Path, seed: int = 0, deterministic: bool = True):
     """A jittable `policy(obs [..., obs_size]) -> action [..., action_size]` (in [-1, 1]) from the
     newest checkpoint of the run in `out_dir`, for seed index `seed` (in a sweep: the run index);
-    the mean action unless `deterministic=False` (then `policy(obs, key)` samples)."""
+    the mean action unless `deterministic=False` (then `policy(obs, key)` samples).
+
+    A recurrent student (student.recurrent != "none"): `policy(obs, hidden) -> (action, hidden)`
+    (`policy(obs, hidden, key)` when sampling), starting from `policy.zero_hidden(batch_shape)`
+    (zeros [*batch_shape, recurrent_size]); zero the hidden state again at every episode start."""
     from gacl_jax import domains
     from gacl_jax.agents import networks, ppo
 
@@ -370,7 +378,15 @@ def load_policy(out_dir: str | pathlib.Path, seed: int = 0, deterministic: bool 
     agent = jax.tree.map(lambda x: x[seed], agents)
     network = networks.make_network(cfg.student, domains.make_env(cfg).action_size)
 
-    if deterministic:
+    if network.is_recurrent:
+        def policy(obs, hidden, key=None):
+            action, _, _, hidden = ppo.act(cfg.student, network, agent, obs,
+                                           jax.random.PRNGKey(0) if deterministic else key,
+                                           deterministic=deterministic, hidden=hidden)
+            return jax.numpy.clip(action, -1.0, 1.0), hidden
+
+        policy.zero_hidden = network.zero_hidden
+    elif deterministic:
         def policy(obs):
             action, _, _ = ppo.act(cfg.student, network, agent, obs, jax.random.PRNGKey(0), deterministic=True)
             return jax.numpy.clip(action, -1.0, 1.0)

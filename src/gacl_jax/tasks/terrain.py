@@ -254,18 +254,23 @@ def check_heightmaps(floor, ceiling, config: TerrainConfig = TerrainConfig()) ->
     """Validate user heightmaps outside jit; returns (floor, ceiling) as float32 numpy arrays.
 
     floor, ceiling: [nx, ny] or [n, nx, ny], the same shape. Raises `TaskError` naming the
-    problem for: non-numeric data, a wrong or mismatched shape, NaN/inf, a floor outside
-    `floor_range`, or a gap ceiling - floor below `min_clearance`. Gaps above `free_gap` are
+    problem for: non-numeric or ragged data, a wrong or mismatched shape, an empty batch, NaN/inf,
+    a floor outside `floor_range`, or a gap ceiling - floor below `min_clearance`. Gaps above `free_gap` are
     accepted (`make_tasks` lowers such a ceiling to free_gap, out of the robot's reach).
     """
     arrays = []
     for name, a in (("floor", floor), ("ceiling", ceiling)):
-        a = np.asarray(a)
+        try:
+            a = np.asarray(a)
+        except (TypeError, ValueError) as e:
+            raise v.TaskError(f"{name}: cannot be read as an array ({e})") from e
         if not (np.issubdtype(a.dtype, np.floating) or np.issubdtype(a.dtype, np.integer)):
             raise v.TaskError(f"{name}: must be a numeric array, got dtype {a.dtype}")
         if a.ndim not in (2, 3) or a.shape[-2:] != tuple(config.grid_shape):
             raise v.TaskError(f"{name}: shape must be {tuple(config.grid_shape)} or "
                               f"(n, {config.grid_shape[0]}, {config.grid_shape[1]}), got {a.shape}")
+        if a.size == 0:
+            raise v.TaskError(f"{name}: holds no heightmaps (shape {a.shape})")
         bad = ~np.isfinite(a)
         if bad.any():
             raise v.TaskError(f"{name}: {int(bad.sum())} non-finite values (NaN or inf), first at index "

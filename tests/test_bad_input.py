@@ -1,0 +1,527 @@
+"""Bad input at the public boundaries: one table of (group, input, call, error, message), the
+source of docs/bad_input.md, and hypothesis properties over generated bad and edge values.
+
+Each call raises the error named in its row with the message fragment in its text, outside jit
+(config errors before anything is traced). After changing TABLE, regenerate the doc with
+`python tests/test_bad_input.py` (test_doc_matches_the_table fails until then).
+"""
+import dataclasses
+import functools
+import json
+import math
+import pathlib
+import shutil
+
+import hypothesis.extra.numpy as hnp
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+import gacl_jax as gj
+from gacl_jax import checkpoint, experiment
+from gacl_jax.agents.ppo import PPOConfig
+from gacl_jax.curriculum.teacher import CurriculumConfig
+from gacl_jax.tasks import barn, reference, terrain, vae
+
+ConfigError, TaskError, CheckpointError = gj.ConfigError, gj.TaskError, checkpoint.CheckpointError
+DOC = pathlib.Path(__file__).resolve().parents[1] / "docs" / "bad_input.md"
+S = barn.GRID_SIZE
+TC = terrain.TerrainConfig()
+NX, NY = TC.grid_shape
+NAV = gj.Config.preset("nav", "tiny")
+QUAD = gj.Config.preset("quadruped", "tiny")
+
+
+def tiny(**overrides):
+    return gj.Config.preset("nav", "tiny", **overrides)
+
+
+# ---- valid inputs, made bad one field at a time ---------------------------------------------
+
+
+def nav_reference(n=3, **changes) -> barn.NavTask:
+    """n open maps (walls only) with the straight path along row 15: a valid reference set."""
+    grid = np.zeros((n, S, S), np.uint8)
+    grid[:, [0, S - 1]] = 1
+    path = np.full((n, barn.MAX_PATH, 2), -1, np.int32)
+    path[:, :S] = np.stack([np.full(S, 15), np.arange(S)], axis=-1)
+    tasks = barn.NavTask(grid=grid, start=np.tile(np.float32(barn.START_POSE), (n, 1)),
+                         goal=np.tile(np.float32(barn.GOAL_XY), (n, 1)), path=path,
+                         path_length=np.full(n, S, np.int32))
+    return tasks.replace(**changes)
+
+
+def terrain_reference(n=2, **changes) -> terrain.TerrainTask:
+    """n flat corridors without ceiling obstacles: a valid reference set."""
+    floor = np.zeros((n, NX, NY), np.float32)
+    tasks = terrain.TerrainTask(floor=floor, ceiling=floor + TC.free_gap,
+                                start=np.tile(np.float32([TC.start_x, 0, 0]), (n, 1)),
+                                goal=np.tile(np.float32([TC.goal_x, 0]), (n, 1)))
+    return tasks.replace(**changes)
+
+
+def with_entry(a, index, value):
+    a = np.array(a)
+    a[index] = value
+    return a
+
+
+FLOOR = np.zeros((NX, NY), np.float32)
+CEILING = FLOOR + TC.free_gap
+
+
+def npz(tmp, **arrays):
+    path = tmp / "reference.npz"
+    np.savez(path, **arrays)
+    return path
+
+
+def not_an_npz(tmp):
+    path = tmp / "garbage.npz"
+    path.write_bytes(b"not a zip archive")
+    return path
+
+
+def unsolvable_grids(n=3, which=1):
+    grids = np.asarray(nav_reference(n).grid).copy()
+    grids[which, :, 10] = 1  # a full column of obstacles
+    return grids
+
+
+# ---- checkpoints ---------------------------------------------------------------------------
+
+
+def ck_state(n=3, dtype=jnp.float32):
+    return {"w": jnp.arange(n * 4, dtype=dtype).reshape(n, 4), "step": jnp.int32(1)}
+
+
+def saved(tmp, steps=(1,)):
+    folder = tmp / "ck"
+    for step in steps:
+        checkpoint.save(folder, step, ck_state(), {"step": step})
+    return folder
+
+
+def damaged(tmp, how):
+    folder = saved(tmp)
+    files = [f for f in (folder / "1").rglob("*") if f.is_file()]
+    if how == "truncate":
+        for f in files:
+            if "state" in f.parts and f.name != "_METADATA" and f.stat().st_size > 0:
+                f.write_bytes(f.read_bytes()[: f.stat().st_size // 3])
+    elif how == "garbage":
+        for f in files:
+            if "state" in f.parts and f.name != "_METADATA":
+                f.write_bytes(b"\x00garbage" * 7)
+    elif how == "metadata":
+        (folder / "1" / "meta" / "metadata").write_text("{not json")
+    elif how == "no state":
+        shutil.rmtree(folder / "1" / "state")
+    return folder
+
+
+def empty_folder(tmp):
+    (tmp / "empty").mkdir()
+    return tmp / "empty"
+
+
+def run_folder_without_config(tmp):
+    (tmp / "run" / experiment.CHECKPOINT_DIR).mkdir(parents=True)
+    return tmp / "run"
+
+
+@functools.cache
+def tiny_vae():
+    """(cfg, params) of an untrained tiny task VAE (latent_dim 32)."""
+    return NAV, vae.init_params(NAV, jax.random.key(0))
+
+
+def saved_vae(tmp):
+    cfg, params = tiny_vae()
+    return vae.save_vae(tmp / "vae", cfg, params)
+
+
+# ---- the table -----------------------------------------------------------------------------
+# (group, input, call(tmp), error type, fragment of the message)
+
+TABLE = [
+    # config: each raises while the Config is built, before anything is traced or compiled
+    ("config", "unknown method", lambda t: gj.Config(method="ppo"), ConfigError, "method: must be one of"),
+    ("config", "unknown env", lambda t: gj.Config(env="car"), ConfigError, "env: must be one of"),
+    ("config", "unknown preset", lambda t: gj.Config.preset("nav", "huge"), ConfigError, "preset: must be one of"),
+    ("config", "num_envs = 0", lambda t: tiny(num_envs=0), ConfigError, "num_envs: must be > 0"),
+    ("config", "negative rollout_steps", lambda t: tiny(rollout_steps=-16), ConfigError, "rollout_steps: must be > 0"),
+    ("config", "num_outer_steps not an integer", lambda t: tiny(num_outer_steps=2.5), ConfigError,
+     "num_outer_steps: must be an integer"),
+    ("config", "vae.latent_dim = 0", lambda t: tiny(**{"vae.latent_dim": 0}), ConfigError, "vae.latent_dim: must be > 0"),
+    ("config", "negative vae.batch_size", lambda t: tiny(**{"vae.batch_size": -8}), ConfigError,
+     "vae.batch_size: must be > 0"),
+    ("config", "terrain.grid_shape with a side of 1", lambda t: tiny(**{"terrain.grid_shape": (1, 32)}), ConfigError,
+     "terrain.grid_shape: must be two ints >= 2"),
+    ("config", "negative student.learning_rate", lambda t: tiny(**{"student.learning_rate": -1e-3}), ConfigError,
+     "student.learning_rate: must be > 0"),
+    ("config", "teacher.gamma above 1", lambda t: tiny(**{"teacher.gamma": 1.5}), ConfigError,
+     "teacher.gamma: must be in [0.0, 1.0]"),
+    ("config", "curriculum.epsilon above 1", lambda t: tiny(**{"curriculum.epsilon": 1.5}), ConfigError,
+     "curriculum.epsilon: must be in [0.0, 1.0], got 1.5"),
+    ("config", "curriculum.epsilon below 0", lambda t: tiny(**{"curriculum.epsilon": -0.1}), ConfigError,
+     "curriculum.epsilon: must be in [0.0, 1.0], got -0.1"),
+    ("config", "curriculum.epsilon NaN", lambda t: tiny(**{"curriculum.epsilon": math.nan}), ConfigError,
+     "curriculum.epsilon: must be in [0.0, 1.0], got nan"),
+    ("config", "student minibatches that do not divide rollout_steps x num_envs",
+     lambda t: tiny(**{"student.num_minibatches": 7}), ConfigError,
+     "student.num_minibatches: must divide the batch of num_steps * num_envs = 16 * 4 = 64, got 7"),
+    ("config", "teacher minibatches that do not divide teacher_horizon x num_envs",
+     lambda t: tiny(num_envs=3), ConfigError,
+     "teacher.num_minibatches: must divide the batch of num_steps * num_envs = 2 * 3 = 6, got 4"),
+    ("config", "a field PPOConfig checks, in a saved config",
+     lambda t: gj.Config.from_dict({**NAV.to_dict(), "teacher": {**NAV.to_dict()["teacher"], "update_epochs": 0}}),
+     ConfigError, "teacher.update_epochs: must be > 0"),
+    ("config", "unknown field", lambda t: tiny(**{"vae.latent_size": 16}), ConfigError,
+     "vae.latent_size: unknown field 'latent_size' of VAEConfig"),
+    ("config", "unknown fields in a saved config", lambda t: gj.Config.from_dict({"env": "nav", "lr": 1e-3}),
+     ConfigError, "config: unknown fields ['lr']"),
+    ("config", "a section set to a value", lambda t: tiny(vae=16), ConfigError, "vae: is a section"),
+    ("config", "a command-line value of the wrong type", lambda t: tiny(num_envs="many"), ConfigError,
+     "num_envs: cannot read 'many' as int"),
+    ("config", "latent size that does not match a loaded VAE",
+     lambda t: vae.load_vae(saved_vae(t), tiny(**{"vae.latent_dim": 16})), ConfigError,
+     "vae.latent_dim: the VAE checkpoint at"),
+    ("config", "latents of another size than vae.latent_dim",
+     lambda t: vae.decode(*tiny_vae(), jnp.zeros((2, 16))), TaskError, "z: expected shape [n, 32] (vae.latent_dim)"),
+    # maps
+    ("tasks", "maps of the wrong shape", lambda t: barn.check_grids(np.zeros((3, 29, 30), np.uint8)), TaskError,
+     "grids: expected shape [..., 30, 30], got (3, 29, 30)"),
+    ("tasks", "float maps", lambda t: barn.check_grids(np.zeros((2, S, S), np.float32)), TaskError,
+     "grids: dtype must be integer or bool"),
+    ("tasks", "maps with NaN", lambda t: barn.check_grids(with_entry(np.zeros((2, S, S)), (1, 4, 5), np.nan)),
+     TaskError, "grids: contain NaN (1 entries, first at (1, 4, 5))"),
+    ("tasks", "map values other than 0 and 1", lambda t: barn.check_grids(with_entry(np.zeros((2, S, S), np.int32),
+                                                                                     (0, 3, 7), 2)),
+     TaskError, "grids: values must be 0 (free) or 1 (obstacle); 1 entries are not, the first np.int32(2) at (0, 3, 7)"),
+    ("tasks", "negative map values", lambda t: barn.check_grids(np.full((1, S, S), -1, np.int8)), TaskError,
+     "grids: values must be 0 (free) or 1 (obstacle)"),
+    ("tasks", "ragged nested lists as maps", lambda t: barn.check_grids([[0, 1], [0]]), TaskError,
+     "grids: cannot be read as an array"),
+    ("tasks", "text as maps", lambda t: barn.check_grids(np.full((1, S, S), "x")), TaskError,
+     "grids: dtype must be integer or bool"),
+    ("tasks", "unsolvable maps where solvable ones are required",
+     lambda t: barn.check_grids(unsolvable_grids(), require_solvable=True), TaskError,
+     "grids: 1 of 3 maps have no path for a robot of radius 2 cells from column 0 to column 29: indices [1]"),
+    # heightmaps
+    ("tasks", "heightmaps of the wrong shape", lambda t: terrain.check_heightmaps(FLOOR[:-1], CEILING[:-1]),
+     TaskError, "floor: shape must be (64, 32) or (n, 64, 32), got (63, 32)"),
+    ("tasks", "floor and ceiling of different shapes",
+     lambda t: terrain.check_heightmaps(FLOOR[None].repeat(2, 0), CEILING), TaskError,
+     "floor and ceiling shapes differ: (2, 64, 32) vs (64, 32)"),
+    ("tasks", "text heightmaps", lambda t: terrain.check_heightmaps(np.full((NX, NY), "x"), CEILING), TaskError,
+     "floor: must be a numeric array"),
+    ("tasks", "ragged heightmaps", lambda t: terrain.check_heightmaps([[0.0, 0.1], [0.0]], CEILING), TaskError,
+     "floor: cannot be read as an array"),
+    ("tasks", "an empty batch of heightmaps",
+     lambda t: terrain.check_heightmaps(np.zeros((0, NX, NY)), np.zeros((0, NX, NY))), TaskError,
+     "floor: holds no heightmaps"),
+    ("tasks", "NaN floor height", lambda t: terrain.check_heightmaps(with_entry(FLOOR, (5, 6), np.nan), CEILING),
+     TaskError, "floor: 1 non-finite values (NaN or inf), first at index (5, 6)"),
+    ("tasks", "infinite ceiling height", lambda t: terrain.check_heightmaps(FLOOR, with_entry(CEILING, (0, 1), np.inf)),
+     TaskError, "ceiling: 1 non-finite values (NaN or inf), first at index (0, 1)"),
+    ("tasks", "floor outside terrain.floor_range", lambda t: terrain.check_heightmaps(FLOOR + 1.0, CEILING + 1.0),
+     TaskError, "floor: heights must be in terrain.floor_range [0.0, 0.5] m"),
+    ("tasks", "ceiling too low to pass", lambda t: terrain.check_heightmaps(FLOOR, with_entry(CEILING, (9, 3), 0.1)),
+     TaskError, "below terrain.min_clearance 0.25 m"),
+    # reference files
+    ("tasks", "reference file missing", lambda t: reference.load_reference(t / "missing.npz"), TaskError,
+     "reference file not found"),
+    ("tasks", "reference file that is not an .npz", lambda t: reference.load_reference(not_an_npz(t)), TaskError,
+     "cannot be read as an .npz file"),
+    ("tasks", "reference .npz without 'grids'", lambda t: reference.load_reference(npz(t, maps=np.zeros((2, S, S)))),
+     TaskError, "missing key 'grids'"),
+    ("tasks", "reference .npz with 'paths' but no 'path_lengths'",
+     lambda t: reference.load_reference(npz(t, grids=nav_reference().grid, paths=nav_reference().path)), TaskError,
+     "'paths' and 'path_lengths' go together"),
+    ("tasks", "terrain .npz without 'ceiling'",
+     lambda t: reference.load_terrain_reference(npz(t, floor=FLOOR[None])), TaskError, "missing key(s) ['ceiling']"),
+    ("tasks", "reference .npz with no maps", lambda t: reference.load_reference(npz(t, grids=np.zeros((0, S, S),
+                                                                                                     np.uint8))),
+     TaskError, "'grids' holds no maps"),
+    ("tasks", "reference .npz with an unsolvable map",
+     lambda t: reference.load_reference(npz(t, grids=unsolvable_grids())), TaskError,
+     "1 of 3 maps have no path for a robot of radius 2 cells"),
+    ("tasks", "terrain .npz with NaN heights",
+     lambda t: reference.load_terrain_reference(npz(t, floor=with_entry(FLOOR[None], (0, 2, 2), np.nan),
+                                                    ceiling=CEILING[None])),
+     TaskError, "floor: 1 non-finite values"),
+    # reference sets in memory (make_train's `reference`)
+    ("tasks", "an empty reference set", lambda t: reference.check_reference(NAV, nav_reference(0)), TaskError,
+     "reference: holds no tasks"),
+    ("tasks", "an unsolvable reference set",
+     lambda t: reference.check_reference(NAV, nav_reference(grid=unsolvable_grids())), TaskError,
+     "reference: grids: 1 of 3 maps have no path"),
+    ("tasks", "a reference set that is not a task batch", lambda t: reference.check_reference(NAV, np.zeros((3, S, S))),
+     TaskError, "reference: expected a NavTask batch for env 'nav', got ndarray"),
+    ("tasks", "terrain tasks as the nav reference set", lambda t: reference.check_reference(NAV, terrain_reference()),
+     TaskError, "reference: expected a NavTask batch for env 'nav', got TerrainTask"),
+    ("tasks", "one map instead of a batch",
+     lambda t: reference.check_reference(NAV, nav_reference(1, grid=nav_reference(1).grid[0])), TaskError,
+     "reference.grid: expected shape [n, H, W]"),
+    ("tasks", "reference starts with NaN",
+     lambda t: reference.check_reference(NAV, nav_reference(start=with_entry(nav_reference().start, (1, 0), np.nan))),
+     TaskError, "reference.start: must be finite numbers, got dtype float32 with 1 non-finite values"),
+    ("tasks", "reference goals of the wrong shape",
+     lambda t: reference.check_reference(NAV, nav_reference(goal=np.zeros((3, 3), np.float32))), TaskError,
+     "reference.goal: expected shape [3, 2], got [3, 3]"),
+    ("tasks", "reference path_length of 0",
+     lambda t: reference.check_reference(NAV, nav_reference(path_length=np.array([30, 0, 30], np.int32))), TaskError,
+     "reference.path_length: must be in [1, 128], got 0 at index 1"),
+    ("tasks", "terrain reference set with a NaN floor",
+     lambda t: reference.check_reference(QUAD, terrain_reference(floor=with_entry(terrain_reference().floor,
+                                                                                  (1, 3, 4), np.nan))),
+     TaskError, "reference: floor: 1 non-finite values (NaN or inf), first at index (1, 3, 4)"),
+    # checkpoints
+    ("checkpoints", "a missing checkpoint folder", lambda t: checkpoint.restore(t / "nope", ck_state()),
+     CheckpointError, "does not exist"),
+    ("checkpoints", "a folder without a complete checkpoint",
+     lambda t: checkpoint.restore(empty_folder(t), ck_state()),
+     CheckpointError, "holds no complete checkpoint"),
+    ("checkpoints", "a step the folder does not have", lambda t: checkpoint.restore(saved(t), ck_state(), step=5),
+     CheckpointError, "has no step 5; it has [1]"),
+    ("checkpoints", "truncated data files", lambda t: checkpoint.restore(damaged(t, "truncate"), ck_state()),
+     CheckpointError, "cannot be restored"),
+    ("checkpoints", "data files overwritten with garbage", lambda t: checkpoint.restore(damaged(t, "garbage"),
+                                                                                         ck_state()),
+     CheckpointError, "cannot be restored"),
+    ("checkpoints", "corrupted JSON metadata", lambda t: checkpoint.restore(damaged(t, "metadata"), ck_state()),
+     CheckpointError, "cannot be restored: JSONDecodeError"),
+    ("checkpoints", "the arrays' folder deleted", lambda t: checkpoint.restore(damaged(t, "no state"), ck_state()),
+     CheckpointError, "cannot be restored: KeyError"),
+    ("checkpoints", "a checkpoint of another config: other shapes",
+     lambda t: checkpoint.restore(saved(t), ck_state(n=5)), CheckpointError,
+     "['w'] is float32[3, 4], expected float32[5, 4] (a checkpoint of another config?)"),
+    ("checkpoints", "a checkpoint of another config: other dtypes",
+     lambda t: checkpoint.restore(saved(t), ck_state(dtype=jnp.int32)), CheckpointError,
+     "['w'] is float32[3, 4], expected int32[3, 4]"),
+    ("checkpoints", "a checkpoint of another config: other structure",
+     lambda t: checkpoint.restore(saved(t), {"w": ck_state()["w"], "opt": jnp.zeros(2)}), CheckpointError,
+     "cannot be restored"),
+    ("checkpoints", "saving a step at or below the newest (a folder of another run)",
+     lambda t: checkpoint.save(saved(t, steps=(1, 4)), 2, ck_state()), CheckpointError,
+     "already holds step 4; cannot save step 2"),
+    ("checkpoints", "resuming a folder that is not a run", lambda t: experiment.resume(run_folder_without_config(t)),
+     FileNotFoundError, "not a gacl-jax run folder"),
+    ("checkpoints", "a policy from a folder that is not a run", lambda t: gj.load_policy(t / "nothing"),
+     FileNotFoundError, "not a gacl-jax run folder"),
+]
+
+
+NEEDS_A_VAE = ("latent size that does not match a loaded VAE", "latents of another size than vae.latent_dim")
+
+
+@pytest.mark.parametrize("group, description, call, error, message", TABLE, ids=[row[1] for row in TABLE])
+def test_bad_input_is_a_clear_error(tmp_path, group, description, call, error, message):
+    with pytest.raises(error) as info:
+        call(tmp_path)
+    assert type(info.value) is error, f"{description}: got {type(info.value).__name__}: {info.value}"
+    assert message in str(info.value), f"{description}: {message!r} not in {str(info.value)!r}"
+
+
+def test_config_errors_come_before_any_tracing(tmp_path):
+    """No config row traces (let alone compiles) anything before it raises."""
+    traced = []
+
+    def listener(event, duration, **kwargs):
+        if event.startswith("/jax/core/compile"):
+            traced.append(event)
+
+    jax.monitoring.register_event_duration_secs_listener(listener)
+    try:
+        for group, description, call, error, _ in TABLE:
+            if group == "config" and description not in NEEDS_A_VAE:
+                with pytest.raises(ConfigError):
+                    call(tmp_path)
+    finally:
+        jax.monitoring.unregister_event_duration_listener(listener)
+    assert traced == []
+
+
+def test_valid_inputs_pass(tmp_path):
+    """The valid inputs the rows start from are accepted (so every row fails for its one change)."""
+    tasks = nav_reference()
+    assert reference.check_reference(NAV, tasks) is tasks
+    tasks = terrain_reference()
+    assert reference.check_reference(QUAD, tasks) is tasks
+    floor, ceiling = terrain.check_heightmaps(FLOOR, CEILING)
+    np.testing.assert_array_equal(ceiling - floor, np.float32(TC.free_gap))
+    np.testing.assert_array_equal(barn.check_grids(nav_reference().grid, require_solvable=True), nav_reference().grid)
+    state, meta = checkpoint.restore(saved(tmp_path), ck_state())
+    assert meta == {"step": 1}
+    np.testing.assert_array_equal(state["w"], ck_state()["w"])
+
+
+# ---- the doc --------------------------------------------------------------------------------
+
+
+def render_doc() -> str:
+    def cell(text):
+        return str(text).replace("|", "\\|")
+
+    lines = ["# Bad input: what the library raises", "",
+             "Generated from `TABLE` in tests/test_bad_input.py (`python tests/test_bad_input.py`), where each row",
+             "is also a test. Every error is raised outside jit, naming the field or the problem; config errors",
+             "before anything is traced. `ConfigError` and `TaskError` are `gacl_jax.ConfigError` /",
+             "`gacl_jax.TaskError` (both `ValueError`s), `CheckpointError` is `gacl_jax.checkpoint.CheckpointError`.",
+             "Reference sets given in memory are checked by `gacl_jax.tasks.reference.check_reference(cfg, tasks)`.",
+             "Faults during a run (NaN/inf, a killed process, a failed save) are covered in tests/test_faults.py:",
+             "`experiment.NonFiniteError` names the agent and the outer step; the last good checkpoint stays.", ""]
+    for group in dict.fromkeys(row[0] for row in TABLE):
+        lines += [f"## {group.capitalize()}", "", "| Input | Error | Message contains |", "|---|---|---|"]
+        lines += [f"| {cell(d)} | `{e.__name__}` | `{cell(m)}` |" for g, d, _, e, m in TABLE if g == group]
+        lines.append("")
+    return "\n".join(lines)
+
+
+def test_doc_matches_the_table():
+    assert DOC.exists() and DOC.read_text() == render_doc(), \
+        "docs/bad_input.md is out of date: run `python tests/test_bad_input.py`"
+
+
+# ---- properties ------------------------------------------------------------------------------
+
+
+def leaf_fields(obj, prefix=""):
+    for f in dataclasses.fields(obj):
+        value = getattr(obj, f.name)
+        if dataclasses.is_dataclass(value):
+            yield from leaf_fields(value, f"{prefix}{f.name}.")
+        else:
+            yield prefix + f.name
+
+
+ODD_VALUES = st.one_of(st.none(), st.booleans(), st.integers(-10**9, 10**9),
+                       st.floats(allow_nan=True, allow_infinity=True), st.text(max_size=4),
+                       st.lists(st.integers(-2, 64), max_size=3), st.lists(st.floats(-2.0, 2.0), max_size=3))
+
+
+@settings(max_examples=150, deadline=None)
+@given(field=st.sampled_from(sorted(leaf_fields(NAV))), value=ODD_VALUES)
+def test_any_value_for_any_field_is_accepted_or_a_config_error_naming_it(field, value):
+    """Config.override with an arbitrary value: a Config, or a ConfigError whose message names the
+    field; never another exception (TypeError, AttributeError, ...)."""
+    try:
+        cfg = NAV.override({field: value})
+    except ConfigError as e:
+        assert field in str(e), f"{field}={value!r}: {e}"
+        return
+    assert gj.Config.from_dict(json.loads(cfg.to_json())).to_json() == cfg.to_json(), "does not survive resume"
+
+
+@settings(max_examples=40, deadline=None)
+@given(epsilon=st.floats(allow_nan=True, allow_infinity=True))
+def test_epsilon_is_accepted_exactly_in_the_unit_interval(epsilon):
+    inside = 0.0 <= epsilon <= 1.0
+    try:
+        cfg = tiny(**{"curriculum.epsilon": epsilon})
+    except ConfigError as e:
+        assert not inside and str(e).startswith("curriculum.epsilon: must be in [0.0, 1.0]")
+    else:
+        assert inside and cfg.curriculum.epsilon == epsilon
+
+
+@settings(max_examples=40, deadline=None)
+@given(envs=st.integers(1, 12), steps=st.integers(1, 12), horizon=st.integers(1, 6),
+       student_mb=st.integers(1, 16), teacher_mb=st.integers(1, 16))
+def test_minibatches_must_divide_their_batch(envs, steps, horizon, student_mb, teacher_mb):
+    """A Config is built iff both agents' minibatch counts divide their batches; the error names
+    the first that does not."""
+    def build():
+        return gj.Config(num_envs=envs, rollout_steps=steps, curriculum=CurriculumConfig(teacher_horizon=horizon),
+                         student=PPOConfig(num_minibatches=student_mb), teacher=PPOConfig(num_minibatches=teacher_mb))
+
+    student_ok, teacher_ok = (steps * envs) % student_mb == 0, (horizon * envs) % teacher_mb == 0
+    if student_ok and teacher_ok:
+        build()
+        return
+    with pytest.raises(ConfigError, match="^student" if not student_ok else "^teacher"):
+        build()
+
+
+@settings(max_examples=40, deadline=None)
+@given(shape=hnp.array_shapes(min_dims=1, max_dims=4, min_side=0, max_side=31))
+def test_grids_of_any_other_shape_are_refused(shape):
+    if len(shape) >= 2 and shape[-2:] == (S, S):
+        shape = shape[:-1] + (S - 1,)
+    with pytest.raises(TaskError, match=r"grids: expected shape \[\.\.\., 30, 30\]"):
+        barn.check_grids(np.zeros(shape, np.uint8))
+
+
+@settings(max_examples=40, deadline=None)
+@given(grids=hnp.arrays(st.sampled_from([np.int8, np.int32, np.int64]), st.tuples(st.integers(1, 3),
+                        st.just(S), st.just(S)), elements=st.integers(-3, 3)))
+def test_grid_values_other_than_0_and_1_are_named(grids):
+    """Integer grids pass iff every value is 0 or 1 (then as uint8, unchanged); otherwise the error
+    counts the bad values and names the first one's index (NumPy order)."""
+    bad = (grids != 0) & (grids != 1)
+    if not bad.any():
+        out = barn.check_grids(grids)
+        assert out.dtype == np.uint8
+        np.testing.assert_array_equal(out, grids)
+        return
+    first = tuple(int(i) for i in np.argwhere(bad)[0])
+    with pytest.raises(TaskError, match=rf"{int(bad.sum())} entries are not, the first .* at {re_tuple(first)}"):
+        barn.check_grids(grids)
+
+
+@settings(max_examples=40, deadline=None)
+@given(grids=hnp.arrays(st.sampled_from([np.float16, np.float32, np.float64]), st.tuples(st.integers(1, 2),
+                        st.just(S), st.just(S)), elements=st.sampled_from([0.0, 1.0, np.nan, np.inf])))
+def test_float_grids_are_refused_and_nan_is_named(grids):
+    message = "contain NaN" if np.isnan(grids).any() else "dtype must be integer or bool"
+    with pytest.raises(TaskError, match=message):
+        barn.check_grids(grids)
+
+
+def re_tuple(t):
+    return r"\(" + ", ".join(map(str, t)) + (",)" if len(t) == 1 else r"\)")
+
+
+HEIGHTS = hnp.arrays(np.float32, (NX, NY), elements=st.floats(0.0, 0.5, width=32))
+
+
+@settings(max_examples=40, deadline=None)
+@given(floor=HEIGHTS, which=st.sampled_from(["floor", "ceiling"]), i=st.integers(0, NX - 1), j=st.integers(0, NY - 1),
+       bad=st.sampled_from([np.nan, np.inf, -np.inf]))
+def test_one_non_finite_height_is_found(floor, which, i, j, bad):
+    """Valid maps pass unchanged; one NaN/inf anywhere is named with its array and index."""
+    ceiling = floor + np.float32(TC.free_gap)
+    f, c = terrain.check_heightmaps(floor, ceiling)
+    np.testing.assert_array_equal(f, floor)
+    np.testing.assert_array_equal(c, ceiling)
+    arrays = {"floor": floor, "ceiling": ceiling}
+    arrays[which] = with_entry(arrays[which], (i, j), bad)
+    with pytest.raises(TaskError, match=rf"^{which}: 1 non-finite values \(NaN or inf\), first at index \({i}, {j}\)"):
+        terrain.check_heightmaps(arrays["floor"], arrays["ceiling"])
+
+
+@settings(max_examples=40, deadline=None)
+@given(floor=HEIGHTS, i=st.integers(0, NX - 1), j=st.integers(0, NY - 1), gap=st.floats(-1.0, 0.24))
+def test_a_gap_below_min_clearance_is_found_where_it_is(floor, i, j, gap):
+    ceiling = with_entry(floor + np.float32(TC.free_gap), (i, j), floor[i, j] + np.float32(gap))
+    with pytest.raises(TaskError, match=rf"^ceiling: gap ceiling - floor is .* m at index \({i}, {j}\)"):
+        terrain.check_heightmaps(floor, ceiling)
+
+
+@settings(max_examples=30, deadline=None)
+@given(floor=HEIGHTS, i=st.integers(0, NX - 1), j=st.integers(0, NY - 1),
+       height=st.floats(-10.0, -1e-3) | st.floats(0.5 + 1e-3, 10.0))
+def test_a_floor_outside_its_range_is_refused(floor, i, j, height):
+    floor = with_entry(floor, (i, j), height)
+    with pytest.raises(TaskError, match=r"^floor: heights must be in terrain.floor_range"):
+        terrain.check_heightmaps(floor, floor + np.float32(TC.free_gap))
+
+
+if __name__ == "__main__":
+    DOC.parent.mkdir(exist_ok=True)
+    DOC.write_text(render_doc())
+    print(f"wrote {DOC}")
