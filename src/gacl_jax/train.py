@@ -208,6 +208,8 @@ def make_train(cfg: Config, reference: Any = None, vae_params: Any = None, verbo
         slot_mask = getattr(proposal, "student_mask", None)
         policy_mask = None if slot_mask is None else jnp.broadcast_to(slot_mask, (num_steps, num_slots))
 
+        # every outer step starts fresh episodes, so a recurrent agent's hidden state starts at
+        # zeros (ppo.rollout carries it through the window and resets it at each done)
         _, tr_s, last_s = ppo.rollout(student_cfg, network, ts.student, env, first, k_roll_s, num_steps)
         ep_s = episodes_of(tr_s)
         scores_s = regret.agent_scores(tr_s, last_s, student_cfg.gamma, student_cfg.gae_lambda)
