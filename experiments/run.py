@@ -39,7 +39,7 @@ def parse_args(argv=None):
     p.add_argument("--time-limit", type=float, default=None, metavar="MINUTES",
                    help="checkpoint and stop after the chunk that ends past this wall time (--resume continues)")
     p.add_argument("--no-eval", action="store_true", help="skip the held-out evaluation at the end")
-    p.add_argument("--eval-tasks", type=int, default=200)
+    p.add_argument("--eval-tasks", type=int, default=100, help="held-out tasks of the final evaluation")
     return p.parse_args(argv)
 
 
