@@ -525,3 +525,15 @@ if __name__ == "__main__":
     DOC.parent.mkdir(exist_ok=True)
     DOC.write_text(render_doc())
     print(f"wrote {DOC}")
+
+
+def test_vae_params_of_another_latent_size_are_refused_before_compiling():
+    from gacl_jax.tasks import vae
+
+    cfg = gj.Config.preset("nav", "tiny", method="gacl")
+    other = vae.init_params(cfg.override({"vae.latent_dim": 16}), jax.random.key(0))
+    with pytest.raises(gj.ConfigError, match=r"vae\.latent_dim.*size 16.*latent_dim=32"):
+        gj.make_train(cfg, vae_params=other)
+    wider = vae.init_params(cfg.override({"vae.hidden": 64}), jax.random.key(0))
+    with pytest.raises(gj.ConfigError, match=r"vae\.widths"):
+        gj.make_train(cfg, vae_params=wider)

@@ -226,6 +226,8 @@ def task_vae(cfg, reference: Any, vae_params=None, verbose: bool = False) -> tup
     of the frozen task VAE `vae_params`, pretrained here on `reference` when None."""
     from gacl_jax.tasks import vae
 
+    if vae_params is not None:
+        check_vae_params(cfg, vae_params)
     if vae_params is None:
         vae_params = vae.pretrained_vae(cfg, reference, jax.random.PRNGKey(VAE_SEED), cache_dir=vae_cache_dir(),
                                         verbose=verbose)
@@ -235,6 +237,24 @@ def task_vae(cfg, reference: Any, vae_params=None, verbose: bool = False) -> tup
         return vae.decode(cfg, vae_params, z, reference=reference, key=key)
 
     return decode, latents
+
+
+def check_vae_params(cfg, vae_params) -> None:
+    """ConfigError naming `vae.latent_dim` (or `vae.widths` for another architecture) unless
+    `vae_params` have the shapes that cfg.vae builds; checked before anything compiles."""
+    from gacl_jax import validation as v
+    from gacl_jax.tasks import vae
+
+    want = jax.eval_shape(lambda: vae.init_params(cfg, jax.random.key(0)))
+    try:  # the decoder's first dense layer reads the latent
+        latent = jnp.shape(vae_params["params"]["decoder"]["Dense_0"]["kernel"])[0]
+    except (KeyError, TypeError, IndexError):
+        latent = None
+    v.require(latent == cfg.vae.latent_dim, "vae.latent_dim",
+              f"the given vae_params decode latents of size {latent}, the config has latent_dim={cfg.vae.latent_dim}")
+    same = jax.tree.structure(want) == jax.tree.structure(vae_params) and all(
+        a.shape == jnp.shape(b) for a, b in zip(jax.tree.leaves(want), jax.tree.leaves(vae_params)))
+    v.require(same, "vae.widths", "the given vae_params have another architecture than cfg.vae (widths / hidden)")
 
 
 def make_curriculum(cfg, domain, vae_params=None, verbose: bool = False) -> Curriculum:
