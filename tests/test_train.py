@@ -103,7 +103,9 @@ def test_typed_and_raw_keys_agree(gacl_run):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
 
 
-FAST_METHODS = ("gacl_no_grounding", "gacl_no_task", "gacl_no_performance", "clutr", "base")
+# gacl_no_task and gacl_no_performance differ from gacl_no_grounding only in traced teacher
+# switches (tested in test_teacher.py); they run with -m slow to keep the default suite short.
+FAST_METHODS = ("gacl_no_grounding", "clutr", "base")
 
 
 @pytest.mark.parametrize("method", [m if m in FAST_METHODS else pytest.param(m, marks=pytest.mark.slow)
