@@ -6,7 +6,6 @@ GACL's pipeline is covered by test_train.py and by the slow full reproduce test.
 import importlib.util
 import json
 import pathlib
-import sys
 
 import jax
 import numpy as np
