@@ -83,7 +83,6 @@ def main(argv=None) -> int:
         raise SystemExit(f"evaluate one env at a time, got {sorted(envs) or 'none (pass --env or runs)'}")
     env_name = envs.pop()
     base_cfg = next(iter(loaded.values()))[0] if loaded else gj.Config.preset(env_name, "tiny")
-    tasks = None
     if args.maps:
         from gacl_jax.tasks.reference import load_reference
 

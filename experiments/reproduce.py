@@ -156,16 +156,14 @@ def snapshot_figure(out: pathlib.Path, env: str, run: dict) -> None:
 
 
 def rollout_video(out: pathlib.Path, env_name: str, run: dict, max_steps: int) -> None:
-    """The trained student (first seed, mean action) on the first held-out task."""
+    """The trained student (first seed, mean action: `gj.load_policy`) on the first held-out task."""
+    import gacl_jax as gj
     from gacl_jax import domains, evaluate, viz
-    from gacl_jax.agents import networks, ppo
 
     cfg = run["cfg"]
     env = domains.make_env(cfg)
     task = jax.tree.map(lambda x: x[0], evaluate.held_out_tasks(cfg, 1))
-    student = jax.tree.map(lambda x: x[0], run["state"].student)
-    network = networks.make_network(cfg.student, env.action_size)
-    act = lambda obs: ppo.act(cfg.student, network, student, obs, jax.random.PRNGKey(0), deterministic=True)[0]
+    act = gj.load_policy(run["folder"])
     qpos = evaluate.rollout(env, act, task, jax.random.PRNGKey(2), min(max_steps, env.config.episode_length))
     frames = env.render(qpos, task, width=320, height=240)
     viz.save_video(frames, out / f"rollout_{env_name}.gif", fps=max(1, round(1.0 / env.config.control_dt)))  # real time

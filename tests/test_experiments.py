@@ -3,9 +3,7 @@ experiments/reproduce.py and the navigation controllers, at the tiny preset on t
 
 One tiny Base RL run folder is trained once per module and shared (Base RL compiles fastest);
 GACL's pipeline is covered by test_train.py and by the slow full reproduce test."""
-import importlib.util
 import json
-import pathlib
 
 import jax
 import numpy as np
@@ -14,18 +12,12 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import gacl_jax as gj
+import scripts
 from gacl_jax import controllers, domains, experiment
 from gacl_jax import evaluate as ev
 
-ROOT = pathlib.Path(__file__).resolve().parents[1]
 OUTER_STEPS = 4
 
-
-def _script(name):
-    spec = importlib.util.spec_from_file_location(name, ROOT / "experiments" / f"{name}.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
 
 
 def _cfg():
@@ -100,7 +92,7 @@ def test_evaluate_module_and_function_both_callable():
 def test_evaluate_cli_on_a_folder_of_runs(base_run, tmp_path, capsys):
     out, _ = base_run
     path = tmp_path / "eval.json"
-    _script("evaluate").main([str(out.parent), "--tasks", "4", "--json", str(path), "--csv", str(tmp_path / "eval.csv")])
+    scripts.load("evaluate").main([str(out.parent), "--tasks", "4", "--json", str(path), "--csv", str(tmp_path / "eval.csv")])
     results = json.loads(path.read_text())["results"]
     assert set(results) == {str(out)}
     r = results[str(out)]
@@ -143,7 +135,7 @@ def test_reproduce_tiny_writes_tables_figures_video(base_run, tmp_path):
     pytest.importorskip("PIL")
     out = tmp_path / "repro"
     try:
-        _script("reproduce").main(["--preset", "tiny", "--envs", "nav", "--methods", "base", "--eval-tasks", "4",
+        scripts.load("reproduce").main(["--preset", "tiny", "--envs", "nav", "--methods", "base", "--eval-tasks", "4",
                                    "--video-steps", "20", "--set", f"num_outer_steps={OUTER_STEPS}", "--out", str(out)])
     except Exception as e:  # rendering needs an offscreen GL (MUJOCO_GL=osmesa or egl)
         if "gl" in type(e).__name__.lower() or "GL" in str(e):

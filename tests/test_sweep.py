@@ -7,9 +7,7 @@ vmapped values x seeds program is only traced (no compile); training it (the lea
 in the update only, each row equals a plain run of its value), the epsilon sweep on GACL and the
 CLI end to end are slow.
 """
-import importlib.util
 import json
-import pathlib
 
 import jax
 import numpy as np
@@ -17,19 +15,13 @@ import pytest
 
 import gacl_jax as gj
 import interop_envs as ie
+import scripts
 from gacl_jax import domains, experiment
 from gacl_jax.train import SWEEPABLE, check_hparams, sweep_field
 
-ROOT = pathlib.Path(__file__).resolve().parents[1]
 LEARNING_RATES = (1e-3, 3e-2)
 SEEDS = 2
 
-
-def _script(name):
-    spec = importlib.util.spec_from_file_location(name, ROOT / "experiments" / f"{name}.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
 
 
 def _cart_cfg(**overrides):
@@ -75,7 +67,7 @@ def test_sweep_values_are_checked_as_the_config_checks_them():
 
 
 def test_cli_reads_a_sweep():
-    run = _script("run")
+    run = scripts.load("run")
     assert run.parse_sweep("epsilon=0.1,0.25,0.5") == {"field": "epsilon", "values": [0.1, 0.25, 0.5]}
     assert run.parse_sweep(None) is None
     for bad in ("epsilon", "epsilon=", "=0.1", "epsilon=a,b"):
@@ -210,7 +202,7 @@ def test_metrics_csv_and_summary_group_runs_by_value(tmp_path):
 def test_evaluation_reports_per_value():
     from gacl_jax import evaluate as ev
 
-    run = _script("run")
+    run = scripts.load("run")
     per_seed = {"success": np.array([0.0, 0.5, 1.0, 1.0]), "return": np.array([1.0, 2.0, 3.0, 5.0])}
     grouped = run.per_value_reports(ev.report(per_seed, 10), {"field": "curriculum.epsilon", "values": [0.1, 0.5]})
     assert list(grouped) == ["0.1", "0.5"]
@@ -227,7 +219,7 @@ def test_cli_sweep_end_to_end_and_resume(tmp_path):
     out = tmp_path / "sweep"
     argv = ["--env", "nav", "--preset", "tiny", "--method", "base", "--set", "num_outer_steps=2", "--chunk", "1",
             "--checkpoint-every", "1", "--sweep", "learning_rate=0.001,0.003", "--no-eval", "--out", str(out)]
-    assert _script("run").main(argv) == 0
+    assert scripts.load("run").main(argv) == 0
     table = experiment.read_metrics(out / experiment.METRICS_FILE)
     np.testing.assert_array_equal(table["sweep_value"], [0.001, 0.003] * 2)
     summary = json.loads((out / experiment.SWEEP_FILE).read_text())
