@@ -248,6 +248,29 @@ def test_truncation_next_task_and_overflow(nav, barn_real):
     np.testing.assert_array_equal(np.asarray(again.metrics["overflow"]), np.asarray(fresh.metrics["overflow"]))
 
 
+def test_next_episode_cache_follows_a_replaced_next_task(nav, barn_real):
+    """The cached next-episode start (scene, first observation) is rebuilt exactly for the envs
+    whose `next_task` a caller replaced, and kept for the others: after the auto-reset every env
+    observes what a fresh reset on its next task observes, and the cache matches the new task."""
+    env, reset, step = nav
+    made = barn.make_tasks(jnp.asarray(barn_real["grids"][[5, 40, 90, 200]]))
+    state = reset(jax.random.split(jax.random.key(4), B), made)
+    changed = np.array([False, True, False, True])
+    other = barn.make_tasks(jnp.asarray(barn_real["grids"][[6, 41, 91, 201]]))
+    next_tasks = jax.tree.map(lambda o, m: jnp.where(changed.reshape((-1,) + (1,) * (o.ndim - 1)), o, m),
+                              other, made)
+    fresh = reset(jax.random.split(jax.random.key(5), B), next_tasks)
+    last = state.info["steps"] + env.config.episode_length - 1
+    state = state.replace(next_task=next_tasks, info={**state.info, "steps": last})
+    out = step(state, jnp.tile(env._neutral_action(), (B, 1)))
+    np.testing.assert_array_equal(np.asarray(out.done), 1.0)
+    np.testing.assert_allclose(np.asarray(out.obs), np.asarray(fresh.obs), atol=1e-5)
+    for name in ("scene", "next_scene"):
+        for a, b in zip(jax.tree.leaves(out.info[name]), jax.tree.leaves(fresh.info["scene"])):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    np.testing.assert_array_equal(np.asarray(out.info["next_cached_for"].grid), np.asarray(next_tasks.grid))
+
+
 def test_step_keeps_the_state_types(nav):
     """reset and step give identical pytrees (shapes, dtypes, weak types): a lax.scan can carry them."""
     env = nav[0]

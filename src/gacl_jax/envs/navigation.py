@@ -47,8 +47,14 @@ of the reference path reached: the position projected onto the polyline of the p
 centres; 1 on success); nan_actions (steps with a NaN action); overflow (LiDAR segments of the
 map beyond the `lidar_segments` budget, which the scan then misses; 0 on all real BARN maps).
 
-Cost note: under vmap the auto-reset branch is computed for every env at every step, so a step
-builds two LiDAR scenes and casts two scans (this step's and the next episode's first).
+Cost note: building a map's LiDAR scene (its level-set segments) costs about as much as a scan,
+so it is built once per task, not per step: `state.info` caches the current task's scene and,
+for `state.next_task`, its scene and the first observation of an episode on it (the start is
+deterministic). A step then casts one scan and builds no scene, although under vmap the
+auto-reset branch is computed for every env. A caller may still replace `next_task` directly
+(base.py): a step finds the cache stale (the task differs from the one it was built for) and
+rebuilds it inside a `lax.while_loop` that, under vmap, runs once if any env is stale and not
+at all otherwise.
 """
 from __future__ import annotations
 
@@ -224,12 +230,11 @@ class NavEnv:
         """Start an episode on `task` (one NavTask, no batch axis; vmap for a batch)."""
         _check_task(task)
         data = self._start_data(task)
-        pose = data.qpos
-        scene = self.scene(task.grid)
-        obs = jnp.tile(self._frame(scene, pose, task.goal, self._neutral_action()), self.config.frame_stack)
+        scene, obs = self._episode_start(task)
         zero = jnp.float32(0.0)
-        metrics = _fresh_metrics(scene.dropped, self._progress(task, pose[:2]))
-        info = {"truncation": zero, "final_obs": obs, "steps": jnp.int32(0), "rng": key}
+        metrics = _fresh_metrics(scene.dropped, self._progress(task, data.qpos[:2]))
+        info = {"truncation": zero, "final_obs": obs, "steps": jnp.int32(0), "rng": key, "scene": scene,
+                "next_scene": scene, "next_obs": obs, "next_cached_for": task}
         return State(data=data, obs=obs, reward=zero, done=zero, metrics=metrics, info=info, task=task,
                      next_task=task)
 
@@ -261,21 +266,15 @@ class NavEnv:
         reward = (cfg.progress_reward * (before - after) - cfg.time_penalty - cfg.collision_penalty * collision
                   + cfg.success_reward * success).astype(jnp.float32)
 
-        # This step's observation on the current task, and the first one of the next episode
-        # (computed together: one scene build and one scan, vmapped over the two).
+        # This step's observation: one scan of the cached scene (see the cost note above).
+        scene = state.info["scene"]
+        frame = self._frame(scene, pose, task.goal, action)
+        obs = jnp.concatenate([frame, state.obs[:FRAME_SIZE * (cfg.frame_stack - 1)]])
         next_task = state.next_task
-        next_start = self._start_data(next_task)
-        grids = jnp.stack([task.grid, next_task.grid])
-        scenes = jax.vmap(self.scene)(grids)
-        poses = jnp.stack([pose, next_start.qpos])
-        goals = jnp.stack([task.goal, next_task.goal])
-        actions = jnp.stack([action, self._neutral_action()])
-        frames = jax.vmap(self._frame)(scenes, poses, goals, actions)
-        obs = jnp.concatenate([frames[0], state.obs[:FRAME_SIZE * (cfg.frame_stack - 1)]])
-        reset_obs = jnp.tile(frames[1], cfg.frame_stack)
+        next_scene, next_obs = self._next_episode_start(state)
 
         prev = jax.tree.map(lambda m, f: jnp.where(state.done > 0, f, m), state.metrics,
-                            _fresh_metrics(scenes.dropped[0], jnp.float32(0.0)))
+                            _fresh_metrics(scene.dropped, jnp.float32(0.0)))
         length = prev["length"] + 1
         speed = jnp.linalg.norm(data.qvel[:2])
         metrics = {
@@ -287,18 +286,42 @@ class NavEnv:
             "collision": collision.astype(jnp.float32),
             "timeout": truncated.astype(jnp.float32),
             "nan_actions": prev["nan_actions"] + nan_action,
-            "overflow": scenes.dropped[0].astype(jnp.float32),
+            "overflow": scene.dropped.astype(jnp.float32),
         }
 
         key, _ = jax.random.split(state.info["rng"])
-        data = jax.tree.map(lambda r, d: jnp.where(done, r, d), next_start, data)
+        data = jax.tree.map(lambda r, d: jnp.where(done, r, d), self._start_data(next_task), data)
         info = {"truncation": truncated.astype(jnp.float32), "final_obs": obs,
-                "steps": jnp.where(done, 0, steps).astype(jnp.int32), "rng": key}
-        return State(data=data, obs=jnp.where(done, reset_obs, obs), reward=reward, done=done.astype(jnp.float32),
+                "steps": jnp.where(done, 0, steps).astype(jnp.int32), "rng": key,
+                "scene": jax.tree.map(lambda n, c: jnp.where(done, n, c), next_scene, scene),
+                "next_scene": next_scene, "next_obs": next_obs, "next_cached_for": next_task}
+        return State(data=data, obs=jnp.where(done, next_obs, obs), reward=reward, done=done.astype(jnp.float32),
                      metrics=metrics, info=info,
                      task=jax.tree.map(lambda n, t: jnp.where(done, n, t), next_task, task), next_task=next_task)
 
     # ---- pieces -------------------------------------------------------------------------------
+
+    def _episode_start(self, task: barn.NavTask) -> tuple[lidar.Scene, jax.Array]:
+        """(the task's LiDAR scene, the first observation float32 [obs_size] of an episode on it)."""
+        scene = self.scene(task.grid)
+        frame = self._frame(scene, self._start_data(task).qpos, task.goal, self._neutral_action())
+        return scene, jnp.tile(frame, self.config.frame_stack)
+
+    def _next_episode_start(self, state: State) -> tuple[lidar.Scene, jax.Array]:
+        """`_episode_start(state.next_task)` from the cache in `state.info`, rebuilt when stale
+        (`next_task` replaced since the cache was made). The rebuild sits in a while loop, not a
+        cond: under vmap a cond computes both branches for every env, whereas a while loop runs
+        its body only while some env needs it, so a batch with no stale env pays one compare."""
+        info = state.info
+        stale = jnp.any(jnp.stack([jnp.any(a != b) for a, b in zip(jax.tree.leaves(state.next_task),
+                                                                     jax.tree.leaves(info["next_cached_for"]))]))
+
+        def rebuild(carry):
+            return jnp.bool_(False), self._episode_start(state.next_task)
+
+        _, (scene, obs) = jax.lax.while_loop(lambda carry: carry[0], rebuild,
+                                             (stale, (info["next_scene"], info["next_obs"])))
+        return scene, obs
 
     def _start_data(self, task: barn.NavTask):
         """MJX data at the task's start, at rest, without running MJX's position stage: that is
