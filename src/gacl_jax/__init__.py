@@ -7,8 +7,33 @@
     report = gj.evaluate(cfg, out.state, jax.random.key(1))
 """
 import importlib
+import importlib.metadata
+import os
 
 __version__ = "0.1.0"
+
+# XLA's GPU fusion autotuner (on by default) compiles the batched LiDAR reduction of the nav env
+# for minutes at >= 1024 envs (measured on an H100, jax 0.11.2: the env step at 1024 envs did
+# not compile within 80 s with it, and compiled in 6.7 s without it; benchmarks/RESULTS.md).
+# Turned off here, before jax reads XLA_FLAGS (at its first computation), unless the user set
+# the flag or GACL_JAX_XLA_DEFAULTS=0. Only for the jaxlib versions known to have the flag: an
+# unknown flag in XLA_FLAGS is a fatal error.
+_FUSION_AUTOTUNER = "--xla_gpu_experimental_enable_fusion_autotuner"
+
+
+def _set_xla_defaults() -> None:
+    flags = os.environ.get("XLA_FLAGS", "")
+    if _FUSION_AUTOTUNER in flags or os.environ.get("GACL_JAX_XLA_DEFAULTS") == "0":
+        return
+    try:
+        jaxlib = tuple(int(x) for x in importlib.metadata.version("jaxlib").split(".")[:2])
+    except (importlib.metadata.PackageNotFoundError, ValueError):
+        return
+    if (0, 10) <= jaxlib <= (0, 11):
+        os.environ["XLA_FLAGS"] = f"{flags} {_FUSION_AUTOTUNER}=false".strip()
+
+
+_set_xla_defaults()
 
 from gacl_jax import envs, tasks  # noqa: E402
 from gacl_jax.config import Config  # noqa: E402
