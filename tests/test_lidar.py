@@ -152,3 +152,16 @@ def test_real_maps_fit_the_default_budget(world):
     scenes = world[1]
     assert scenes.kind.shape[0] == 250
     assert int(jnp.max(scenes.dropped)) == 0
+
+
+@settings(max_examples=8, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(which=st.integers(0, 249), seed=st.integers(0, 2**31 - 1))
+def test_scan_reads_every_valid_row_wherever_it_sits(world, which, seed):
+    """The scan stops after the last chunk that holds a valid row: shuffling a scene's rows (valid
+    ones now behind padding, in late chunks) gives the same ranges as the compact scene."""
+    env, scenes, _, scan = world
+    scene = jax.tree.map(lambda a: a[which], scenes)
+    order = jnp.asarray(np.random.default_rng(seed).permutation(scene.kind.shape[0]))
+    shuffled = scene.replace(**{f: getattr(scene, f)[order] for f in ("kind", "offset", "lo", "hi", "valid")})
+    pose = jnp.array([0.3 + 3.9 * (seed % 97) / 97, 0.5 + 3.5 * (seed % 89) / 89, seed % 628 / 100.0])
+    np.testing.assert_array_equal(np.asarray(scan(shuffled, pose)), np.asarray(scan(scene, pose)))

@@ -161,7 +161,12 @@ def scan(scene: Scene, pose: jax.Array, max_range: float = DEFAULT_RANGE) -> jax
     coordinate) / (the direction's normal coordinate), with the reciprocals computed per beam
     and kind, so a beam-segment pair costs a few selects, a multiply, a fused multiply-add and
     compares (no division, no gather). Segments are taken SEGMENT_CHUNK at a time with a
-    running minimum (lax.scan), which keeps the intermediate at [NUM_BEAMS, SEGMENT_CHUNK].
+    running minimum, which keeps the intermediate at [NUM_BEAMS, SEGMENT_CHUNK]; the loop stops
+    after the last chunk that holds a valid segment (a `lax.while_loop`, so a batch under vmap
+    runs as many chunks as its most cluttered scene needs, not the whole budget: real maps use
+    77-435 of the default 768). Every valid row is scanned wherever it sits; the saving comes
+    from the valid rows coming first, as `hfield_cross_section` (and the nav env's union of the
+    fixed corridor with it) gives them.
     """
     chex.assert_shape(pose, (3,))
     pose = jnp.asarray(pose, jnp.float32)
@@ -187,5 +192,14 @@ def scan(scene: Scene, pose: jax.Array, max_range: float = DEFAULT_RANGE) -> jax
     pad = -scene.kind.shape[-1] % SEGMENT_CHUNK
     chunks = tuple(jnp.pad(getattr(scene, f), (0, pad)).reshape(-1, SEGMENT_CHUNK)
                    for f in ("kind", "offset", "lo", "hi", "valid"))  # padding: valid False
-    best, _ = jax.lax.scan(nearest, jnp.full(NUM_BEAMS, jnp.inf, jnp.float32), chunks)
+    # chunks up to the last one holding a valid row
+    needed = jnp.max(jnp.where(jnp.any(chunks[-1], axis=1), jnp.arange(chunks[-1].shape[0]) + 1, 0))
+
+    def body(carry):
+        i, best = carry
+        best, _ = nearest(best, tuple(c[i] for c in chunks))
+        return i + 1, best
+
+    _, best = jax.lax.while_loop(lambda carry: carry[0] < needed, body,
+                                 (jnp.int32(0), jnp.full(NUM_BEAMS, jnp.inf, jnp.float32)))
     return jnp.minimum(best, jnp.float32(max_range)).astype(jnp.float32)
