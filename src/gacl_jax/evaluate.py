@@ -54,13 +54,18 @@ def run_episodes(env, act_fn, tasks: Any, key: jax.Array, episode_length: int, h
     """One episode per task (leading axis [n]) with actions `act_fn(states [n], key) -> [n, A]`;
     returns the env's episode metrics [n] of the first episode each env finishes (the time
     limit guarantees one). With `hidden` (a recurrent policy's initial state, leading axis [n]),
-    `act_fn(states, hidden, key) -> (actions, hidden)`, the state zeroed after every done."""
+    `act_fn(states, hidden, key) -> (actions, hidden)`, the state zeroed after every done.
+    Stops as soon as every env has finished an episode (a while loop over at most
+    `episode_length` steps; step t always draws the same key, so the result does not depend
+    on when the loop stops)."""
     n = jax.tree.leaves(tasks)[0].shape[0]
     k_reset, k_act = jax.random.split(key)
     state = jax.vmap(env.reset)(jax.random.split(k_reset, n), tasks)
+    step_keys = jax.random.split(k_act, episode_length)
 
-    def step(carry, step_key):
-        state, hidden, finished, recorded = carry
+    def step(carry):
+        t, state, hidden, finished, recorded = carry
+        step_key = step_keys[t]
         if hidden is None:
             action = act_fn(state, step_key)
         else:
@@ -70,11 +75,15 @@ def run_episodes(env, act_fn, tasks: Any, key: jax.Array, episode_length: int, h
                               hidden)
         first_end = (state.done > 0) & ~finished
         recorded = jax.tree.map(lambda r, m: jnp.where(first_end, m, r), recorded, state.metrics)
-        return (state, hidden, finished | first_end, recorded), None
+        return t + 1, state, hidden, finished | first_end, recorded
+
+    def running(carry):
+        t, _, _, finished, _ = carry
+        return (t < episode_length) & ~jnp.all(finished)
 
     recorded = jax.tree.map(jnp.zeros_like, state.metrics)
-    (state, _, finished, recorded), _ = jax.lax.scan(step, (state, hidden, jnp.zeros(n, bool), recorded),
-                                                     jax.random.split(k_act, episode_length))
+    _, state, _, finished, recorded = jax.lax.while_loop(
+        running, step, (jnp.int32(0), state, hidden, jnp.zeros(n, bool), recorded))
     recorded["finished"] = finished.astype(jnp.float32)
     return recorded
 
