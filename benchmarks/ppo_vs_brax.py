@@ -37,7 +37,6 @@ import time
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 
 def evaluate_policy(env, tasks, act, key) -> dict:

@@ -3,6 +3,12 @@ all three updates) and of Base RL, against the number of parallel envs.
 
     python benchmarks/train_throughput.py --env nav --methods gacl base --envs 128 1024 4096 \
         --outer-steps 5 --json out.json
+    python benchmarks/train_throughput.py --env nav --methods base --envs 128 --devices 1 --compare-plain
+
+`--devices N` times the sharded program (`Config.num_devices` = N: the envs split over N
+devices); `--compare-plain` also times the plain one-device program (num_devices None) in the
+same process, before it, and prints the sharded / plain ratio of chunk times (the peak memory
+is the process's peak so far, so only the first row's is its own).
 
 For each (method, num_envs): compile time of one chunk of `--outer-steps` outer steps, then the
 median wall time of `--repeats` further chunks (synchronised with block_until_ready), env steps
@@ -21,12 +27,12 @@ import jax
 
 
 def measure(env: str, method: str, num_envs: int, rollout_steps: int, outer_steps: int, repeats: int,
-            seeds: int, reference=None) -> dict:
+            seeds: int, reference=None, num_devices: int | None = None) -> dict:
     import gacl_jax as gj
     from gacl_jax.experiment import over_seeds
 
     cfg = gj.Config.preset(env, "paper", method=method, num_envs=num_envs, rollout_steps=rollout_steps,
-                           num_outer_steps=outer_steps * (repeats + 1))
+                           num_outer_steps=outer_steps * (repeats + 1), num_devices=num_devices)
     t0 = time.perf_counter()
     train = gj.make_train(cfg, reference=reference)
     build_s = time.perf_counter() - t0
@@ -50,7 +56,8 @@ def measure(env: str, method: str, num_envs: int, rollout_steps: int, outer_step
     stats = jax.devices()[0].memory_stats() or {}
     if "peak_bytes_in_use" in stats:
         peak = stats["peak_bytes_in_use"] / 2**30
-    return {"env": env, "method": method, "num_envs": num_envs, "seeds": seeds, "rollout_steps": rollout_steps,
+    return {"env": env, "method": method, "num_envs": num_envs, "num_devices": num_devices, "seeds": seeds,
+            "rollout_steps": rollout_steps,
             "outer_steps_per_chunk": outer_steps, "build_s": build_s, "compile_s": compile_s - wall,
             "chunk_s_median": wall, "chunk_s_all": times, "sps_total": agents * student_steps / wall,
             "sps_student": student_steps / wall, "outer_steps_per_s": outer_steps / wall, "peak_gib": peak,
@@ -67,23 +74,38 @@ def main(argv=None) -> int:
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--seeds", type=int, default=1)
     p.add_argument("--reference", default=None, help=".npz of reference tasks (default: generated)")
+    p.add_argument("--devices", type=int, default=None,
+                   help="shard the envs over this many devices (Config.num_devices; default: the plain program)")
+    p.add_argument("--compare-plain", action="store_true",
+                   help="with --devices: also time the plain program in the same process, and the ratio")
     p.add_argument("--json", default=None)
     args = p.parse_args(argv)
+    if args.compare_plain and args.devices is None:
+        p.error("--compare-plain needs --devices N (the sharded program to compare with the plain one)")
+    variants = [None, args.devices] if args.compare_plain else [args.devices]
     reference = None
     if args.reference:
         from gacl_jax.tasks.reference import load_reference
 
         reference = load_reference(args.reference)
     rows = []
-    print(f"{'method':>8} {'envs':>7} {'seeds':>5} {'compile s':>9} {'chunk s':>8} {'SPS total':>12} "
+    print(f"{'method':>8} {'envs':>7} {'devices':>7} {'seeds':>5} {'compile s':>9} {'chunk s':>8} {'SPS total':>12} "
           f"{'SPS student':>12} {'peak GiB':>8}", flush=True)
     for method in args.methods:
         for n in args.envs:
-            r = measure(args.env, method, n, args.rollout_steps, args.outer_steps, args.repeats, args.seeds, reference)
-            rows.append(r)
-            peak = f"{r['peak_gib']:.2f}" if r["peak_gib"] is not None else "-"
-            print(f"{method:>8} {n:>7} {args.seeds:>5} {r['compile_s']:>9.1f} {r['chunk_s_median']:>8.3f} "
-                  f"{r['sps_total']:>12,.0f} {r['sps_student']:>12,.0f} {peak:>8}", flush=True)
+            for num_devices in variants:
+                r = measure(args.env, method, n, args.rollout_steps, args.outer_steps, args.repeats, args.seeds,
+                            reference, num_devices)
+                rows.append(r)
+                peak = f"{r['peak_gib']:.2f}" if r["peak_gib"] is not None else "-"
+                devices = "plain" if num_devices is None else num_devices
+                print(f"{method:>8} {n:>7} {devices:>7} {args.seeds:>5} {r['compile_s']:>9.1f} "
+                      f"{r['chunk_s_median']:>8.3f} {r['sps_total']:>12,.0f} {r['sps_student']:>12,.0f} {peak:>8}",
+                      flush=True)
+            if args.compare_plain:
+                plain, sharded = rows[-2], rows[-1]
+                sharded["vs_plain"] = sharded["chunk_s_median"] / plain["chunk_s_median"]
+                print(f"{method:>8} {n:>7} sharded / plain chunk time: {sharded['vs_plain']:.3f}", flush=True)
     if args.json:
         with open(args.json, "w") as f:
             json.dump(rows, f, indent=2)

@@ -5,11 +5,14 @@
     python experiments/run.py --env nav --set curriculum.epsilon=0.5 --set student.learning_rate=1e-3
     python experiments/run.py --env nav --seeds 3 --sweep epsilon=0.1,0.25,0.5
     python experiments/run.py --resume runs/quad
+    python experiments/run.py --env nav --preset session --devices 4     # envs split over 4 GPUs
+    python experiments/run.py --env nav --preset session --distributed  # on every host (jax.distributed)
 """
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import pathlib
 import sys
 import time
@@ -31,6 +34,13 @@ def parse_args(argv=None):
     p.add_argument("--sweep", default=None, metavar="FIELD=V1,V2,...",
                    help="train every value of one hyperparameter (x --seeds) in one vmapped program: "
                         "curriculum.epsilon or a student PPO coefficient (learning_rate, ent_coef, ...)")
+    p.add_argument("--devices", type=int, default=None, metavar="N",
+                   help="split the envs over the first N devices (config num_devices; default: the plain "
+                        "one-device program); with --distributed: default every device of every process")
+    p.add_argument("--distributed", action="store_true",
+                   help="join a multi-host run first (jax.distributed.initialize): the same command on every host, "
+                        "with a cluster JAX detects (SLURM, Open MPI, ...) or JAX_COORDINATOR_ADDRESS, "
+                        "JAX_NUM_PROCESSES and JAX_PROCESS_ID set")
     p.add_argument("--reference", default=None, help=".npz of the user's reference tasks (BARN format)")
     p.add_argument("--out", default=None, help="run folder (default runs/<env>-<method>-<time>)")
     p.add_argument("--chunk", type=int, default=None, help="outer steps per compiled call (default: ~20 per run)")
@@ -45,10 +55,15 @@ def parse_args(argv=None):
 
 def main(argv=None) -> int:
     args = parse_args(argv)
+    if args.distributed:  # before anything asks jax for its devices
+        initialize_distributed()
     import gacl_jax as gj
     from gacl_jax import experiment
+    from gacl_jax.train import make_mesh
 
     if args.resume:
+        if args.devices is not None:
+            raise SystemExit("--devices applies to a new run; a resumed run keeps the num_devices of its config.json")
         result = experiment.resume(args.resume, time_limit=_seconds(args.time_limit))
         out = pathlib.Path(args.resume)
         cfg = gj.Config.from_dict(experiment.load_run_config(out)["config"])
@@ -61,8 +76,11 @@ def main(argv=None) -> int:
             overrides[k.strip()] = v.strip()
         if args.method:
             overrides["method"] = args.method
+        if args.devices is not None or args.distributed:
+            overrides["num_devices"] = args.devices if args.devices is not None else jax.device_count()
         try:
             cfg = gj.Config.preset(args.env, args.preset, **overrides)
+            make_mesh(cfg.num_devices)  # too few devices: an error before a run folder is made
         except gj.ConfigError as e:
             raise SystemExit(f"config error: {e}")
         reference = None
@@ -74,7 +92,7 @@ def main(argv=None) -> int:
         chunk = args.chunk or max(1, cfg.num_outer_steps // 20)
         print(f"gacl-jax {gj.__version__} on {jax.default_backend()}: env={cfg.env} method={cfg.method} "
               f"preset={args.preset} envs={cfg.num_envs} T={cfg.rollout_steps} outer steps={cfg.num_outer_steps} "
-              f"seeds={args.seeds} -> {out}", flush=True)
+              f"seeds={args.seeds} devices={cfg.num_devices or 'plain'} -> {out}", flush=True)
         try:
             sweep = parse_sweep(args.sweep)
             result = experiment.run(cfg, out, seeds=args.seeds, seed=args.seed, chunk=chunk,
@@ -96,6 +114,15 @@ def main(argv=None) -> int:
         (out / "evaluation.json").write_text(json.dumps(record, indent=2))
     print(f"results in {out}")
     return 0
+
+
+def initialize_distributed() -> None:
+    """`jax.distributed.initialize()`. On a cluster that JAX detects (SLURM, Open MPI, Kubernetes,
+    Cloud TPU) it needs nothing; elsewhere set JAX_COORDINATOR_ADDRESS (host:port of process 0,
+    which jax reads), JAX_NUM_PROCESSES and JAX_PROCESS_ID (which jax does not read: read here)."""
+    count, index = os.environ.get("JAX_NUM_PROCESSES"), os.environ.get("JAX_PROCESS_ID")
+    jax.distributed.initialize(num_processes=None if count is None else int(count),
+                               process_id=None if index is None else int(index))
 
 
 def parse_sweep(text):

@@ -34,7 +34,9 @@ class Config:
     steps per outer step; `num_outer_steps` outer steps in all ("epochs" in the paper).
     `reference_size`: how many tasks the generated default reference set holds (a user's own set
     replaces it); `manual_stages`: the manual curriculum's number of equal stages; `physics`: the
-    student env's physics randomisation (off by default; envs/randomisation.py)."""
+    student env's physics randomisation (off by default; envs/randomisation.py). `num_devices`:
+    None runs the plain one-device program; N splits the envs over the first N of `jax.devices()`
+    (train.py, "Several devices"); num_envs must be a multiple of N."""
 
     env: str = "nav"
     method: str = "gacl"
@@ -43,6 +45,7 @@ class Config:
     num_outer_steps: int = 5000
     reference_size: int = 250
     manual_stages: int = 5
+    num_devices: int | None = None
     nav: NavEnvConfig = NavEnvConfig()
     barn: BarnConfig = BarnConfig()
     quadruped: QuadrupedEnvConfig = QuadrupedEnvConfig()
@@ -61,6 +64,11 @@ class Config:
         v.positive("num_outer_steps", self.num_outer_steps, integer=True)
         v.positive("reference_size", self.reference_size, integer=True)
         v.positive("manual_stages", self.manual_stages, integer=True)
+        if self.num_devices is not None:
+            v.positive("num_devices", self.num_devices, integer=True)
+            v.require(self.num_envs % self.num_devices == 0, "num_devices",
+                      f"must divide num_envs = {self.num_envs} (each device runs num_envs / num_devices envs), "
+                      f"got {self.num_devices}")
         for f in dataclasses.fields(self):
             value = getattr(self, f.name)
             expected = _section_type(f)

@@ -144,7 +144,10 @@ def _loop(cfg, out, seeds, seed, chunk, checkpoint_every, reference, progress, t
             run_chunk[n] = jax.jit(over_seeds(lambda st: train.run(st, n), runs), donate_argnums=0)
         return run_chunk[n](s)
 
-    writer = _tensorboard(out) if tensorboard else None
+    # under jax.distributed every process runs this loop; only the first writes the run's files
+    # (metrics, snapshots, tensorboard), while all of them save checkpoints (orbax writes jointly)
+    lead = jax.process_index() == 0
+    writer = _tensorboard(out) if tensorboard and lead else None
     steps_per_outer = cfg.num_envs * cfg.rollout_steps * runs
     total = cfg.num_outer_steps
     bar = _progress_bar(total, done) if progress else None
@@ -155,8 +158,9 @@ def _loop(cfg, out, seeds, seed, chunk, checkpoint_every, reference, progress, t
         state, metrics = run_steps(state, n)
         metrics = jax.device_get(metrics)
         elapsed = time.perf_counter() - t0
-        _append_metrics(out / METRICS_FILE, metrics, done, seeds, run_values)
-        _save_snapshot(out / SNAPSHOT_DIR, state.snapshot, done + n)
+        if lead:
+            _append_metrics(out / METRICS_FILE, metrics, done, seeds, run_values)
+            _save_snapshot(out / SNAPSHOT_DIR, state.snapshot, done + n)
         if writer is not None:
             _write_tensorboard(writer, metrics, done)
         if float(np.max(np.asarray(state.nonfinite))) > 0:
@@ -182,7 +186,7 @@ def _loop(cfg, out, seeds, seed, chunk, checkpoint_every, reference, progress, t
         bar.close()
     if writer is not None:
         writer.close()
-    if sweep is not None:
+    if sweep is not None and lead:
         (out / SWEEP_FILE).write_text(json.dumps(sweep_summary(out / METRICS_FILE), indent=2))
     return {"state": state, "metrics_file": out / METRICS_FILE, "steps": done, "sweep": sweep}
 

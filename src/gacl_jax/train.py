@@ -15,6 +15,15 @@ One outer step ("epoch" in the paper), for S = `cfg.num_envs` task slots (one en
 Everything above is one jitted program; metrics are reduced to scalars per outer step, so a
 long run's memory stays flat.
 
+Several devices (`cfg.num_devices` = N): the same one jitted scan, partitioned by XLA (GSPMD).
+The env-batch axis of the proposed tasks, of the env states and of the rollouts is constrained
+to split over a 1-D mesh named "envs" of N devices; the train state (agents, optimisers,
+teacher) is replicated. XLA runs each device's share of the env physics and the policy in the
+rollouts, and turns means over the env batch into all-reduces. Each PPO epoch shuffles the
+whole batch (one permutation, as on one device), then splits every minibatch over the devices
+(`ppo.update(shard_minibatches=...)`), so each device takes the gradient of its share and XLA
+all-reduces the gradients. The arithmetic is that of one device, up to the order of float sums. With `num_devices=None` (the default) no mesh and no constraint enter the program.
+
 Sweeps: `train(key, hparams)` takes the SWEEPABLE hyperparameters as traced numbers kept in the
 train state, so `jax.vmap(train)(keys, hparams)` runs several values (times seeds) in one
 compiled program.
@@ -22,12 +31,14 @@ compiled program.
 from __future__ import annotations
 
 import copy
+import functools
 from typing import Any, Callable
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import struct
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from gacl_jax import domains
 from gacl_jax import validation as v
@@ -38,6 +49,7 @@ from gacl_jax.curriculum import teacher as teacher_lib
 from gacl_jax.envs import randomisation
 
 NUM_SNAPSHOT_TASKS = 4  # tasks kept from the latest outer step, for figures of what the teacher wrote
+ENV_AXIS = "envs"  # the mesh axis that the env batch is split over (cfg.num_devices)
 
 
 @struct.dataclass
@@ -99,6 +111,43 @@ def normalised_return(episodes: dict, rewards: jax.Array, low: jax.Array, high: 
     finished = jnp.sum(episodes["metrics"]["return"] * done, axis=0) / jnp.maximum(count, 1.0)
     ret = jnp.where(count > 0, finished, jnp.sum(rewards, axis=0))
     return jnp.clip((ret - low) / jnp.maximum(high - low, 1e-6), 0.0, 1.0)
+
+
+# ---- several devices: the env batch split over a mesh -------------------------------------------
+
+
+def make_mesh(num_devices: int | None) -> Mesh | None:
+    """A 1-D Mesh named ENV_AXIS over the first `num_devices` of `jax.devices()` (under
+    `jax.distributed`: of every process's devices), or None for None (the plain program).
+    ConfigError naming num_devices when there are fewer devices, or when several processes
+    would leave some of theirs out."""
+    if num_devices is None:
+        return None
+    count = jax.device_count()
+    v.require(num_devices <= count, "num_devices",
+              f"asks for {num_devices} devices but jax sees {count} ({jax.default_backend()}: "
+              f"{', '.join(str(d) for d in jax.devices())}); on a CPU, set "
+              f"XLA_FLAGS=--xla_force_host_platform_device_count={num_devices} before jax starts")
+    v.require(jax.process_count() == 1 or num_devices == count, "num_devices",
+              f"must be every device of the {jax.process_count()} processes ({count}) under jax.distributed, "
+              f"got {num_devices}")
+    return Mesh(np.asarray(jax.devices()[:num_devices]), (ENV_AXIS,))
+
+
+def shard_envs(mesh: Mesh | None, tree: Any, env_axis: int = 0) -> Any:
+    """`tree` with axis `env_axis` of every leaf split over the mesh's ENV_AXIS devices (the
+    other axes whole); `tree` itself when mesh is None. Under vmap the batched axes stay whole."""
+    if mesh is None:
+        return tree
+    spec = PartitionSpec(*([None] * env_axis), ENV_AXIS)
+    return jax.lax.with_sharding_constraint(tree, NamedSharding(mesh, spec))
+
+
+def replicate(mesh: Mesh | None, tree: Any) -> Any:
+    """`tree` whole on every device of the mesh; `tree` itself when mesh is None."""
+    if mesh is None:
+        return tree
+    return jax.lax.with_sharding_constraint(tree, NamedSharding(mesh, PartitionSpec()))
 
 
 # ---- sweeps: hyperparameters as traced numbers -------------------------------------------------
@@ -168,10 +217,15 @@ def make_train(cfg: Config, reference: Any = None, vae_params: Any = None, verbo
     hparams:    {SWEEPABLE field: float []}: values that replace cfg's for this run, traced, so
                 `jax.vmap(train)(keys, hparams)` sweeps them in one program (default: cfg's).
     With `cfg.physics` on, the student env runs randomised physics (envs/randomisation.py).
+    With `cfg.num_devices` = N, the envs are split over N devices (see the module docstring);
+    the train state comes out replicated on them (ConfigError if jax sees fewer than N).
     Also exposed: `train.init(key, hparams=None) -> TrainState`, `train.run(state, num_steps)
     -> (state, metrics)` (num_steps static) for running the same scan in chunks, and
-    `train.env`, `train.curriculum`, `train.reference`, `train.network`.
+    `train.env`, `train.curriculum`, `train.reference`, `train.network`, `train.mesh` (None
+    without cfg.num_devices).
     """
+    mesh = make_mesh(cfg.num_devices)
+    shard_minibatches = None if mesh is None else functools.partial(shard_envs, mesh, env_axis=1)
     if domain is None:
         domain = domains.make(cfg, reference)
     else:
@@ -195,14 +249,16 @@ def make_train(cfg: Config, reference: Any = None, vae_params: Any = None, verbo
         if "curriculum.epsilon" in hparams:
             cstate = _with_epsilon(cstate, hparams["curriculum.epsilon"])
         snapshot = jax.tree.map(lambda x: x[:NUM_SNAPSHOT_TASKS], domain.reference)
-        return TrainState(student=student, antagonist=antagonist, curriculum=cstate, key=key,
-                          step=jnp.int32(0), nonfinite=jnp.float32(0.0), snapshot=snapshot, hparams=hparams)
+        return replicate(mesh, TrainState(student=student, antagonist=antagonist, curriculum=cstate, key=key,
+                                          step=jnp.int32(0), nonfinite=jnp.float32(0.0), snapshot=snapshot,
+                                          hparams=hparams))
 
     def outer_step(ts: TrainState, _) -> tuple[TrainState, dict]:
         student_cfg = _student_config(cfg, ts.hparams)
         key, k_prop, k_reset, k_roll_s, k_roll_a, k_upd_s, k_upd_a, k_obs = jax.random.split(ts.key, 8)
         tasks, proposal = curriculum.propose(ts.curriculum, k_prop)
-        first = jax.vmap(env.reset)(jax.random.split(k_reset, num_slots), tasks)
+        tasks = shard_envs(mesh, tasks)
+        first = shard_envs(mesh, jax.vmap(env.reset)(jax.random.split(k_reset, num_slots), tasks))
         # Robust PLR (curriculum/plr.py): a proposal's `student_mask` (bool [S]) names the slots
         # the agents' policies learn from; the other slots are only scored.
         slot_mask = getattr(proposal, "student_mask", None)
@@ -211,9 +267,11 @@ def make_train(cfg: Config, reference: Any = None, vae_params: Any = None, verbo
         # every outer step starts fresh episodes, so a recurrent agent's hidden state starts at
         # zeros (ppo.rollout carries it through the window and resets it at each done)
         _, tr_s, last_s = ppo.rollout(student_cfg, network, ts.student, env, first, k_roll_s, num_steps)
+        tr_s, last_s = shard_envs(mesh, tr_s, env_axis=1), shard_envs(mesh, last_s)
         ep_s = episodes_of(tr_s)
         scores_s = regret.agent_scores(tr_s, last_s, student_cfg.gamma, student_cfg.gae_lambda)
-        student, m_s = ppo.update(student_cfg, network, ts.student, tr_s, last_s, k_upd_s, policy_mask=policy_mask)
+        student, m_s = ppo.update(student_cfg, network, ts.student, tr_s, last_s, k_upd_s, policy_mask=policy_mask,
+                                  shard_minibatches=shard_minibatches)
         metrics = episode_means(ep_s, "student")
         metrics.update({f"student/{k}": v for k, v in m_s.items()})
         nonfinite = jnp.maximum(ts.nonfinite, m_s["nonfinite"])
@@ -221,10 +279,11 @@ def make_train(cfg: Config, reference: Any = None, vae_params: Any = None, verbo
         antagonist, scores_a = ts.antagonist, scores_s
         if curriculum.needs_antagonist:
             _, tr_a, last_a = ppo.rollout(student_cfg, network, ts.antagonist, env, first, k_roll_a, num_steps)
+            tr_a, last_a = shard_envs(mesh, tr_a, env_axis=1), shard_envs(mesh, last_a)
             ep_a = episodes_of(tr_a)
             scores_a = regret.agent_scores(tr_a, last_a, student_cfg.gamma, student_cfg.gae_lambda)
             antagonist, m_a = ppo.update(student_cfg, network, ts.antagonist, tr_a, last_a, k_upd_a,
-                                          policy_mask=policy_mask)
+                                          policy_mask=policy_mask, shard_minibatches=shard_minibatches)
             metrics.update(episode_means(ep_a, "antagonist"))
             metrics.update({f"antagonist/{k}": v for k, v in m_a.items()})
             nonfinite = jnp.maximum(nonfinite, m_a["nonfinite"])
@@ -246,7 +305,7 @@ def make_train(cfg: Config, reference: Any = None, vae_params: Any = None, verbo
         new = TrainState(student=student, antagonist=antagonist, curriculum=cstate, key=key, step=ts.step + 1,
                          nonfinite=nonfinite,
                          snapshot=jax.tree.map(lambda x: x[:NUM_SNAPSHOT_TASKS], tasks), hparams=ts.hparams)
-        return new, metrics
+        return replicate(mesh, (new, metrics))
 
     def run(ts: TrainState, num_outer_steps: int) -> tuple[TrainState, dict]:
         return jax.lax.scan(outer_step, ts, None, length=num_outer_steps)
@@ -257,5 +316,5 @@ def make_train(cfg: Config, reference: Any = None, vae_params: Any = None, verbo
 
     train.init, train.run = init, run
     train.env, train.curriculum, train.network, train.domain = env, curriculum, network, domain
-    train.reference = domain.reference
+    train.reference, train.mesh = domain.reference, mesh
     return train

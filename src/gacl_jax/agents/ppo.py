@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-from typing import Any
+from typing import Any, Callable
 
 import chex
 import jax
@@ -399,7 +399,8 @@ def _check_transitions(transitions: Transition, last_value: jax.Array, policy_ma
 
 
 def update(cfg: PPOConfig, network: ActorCritic, agent_state: AgentState, transitions: Transition,
-           last_value: jax.Array, key: jax.Array, policy_mask: jax.Array | None = None) -> tuple[AgentState, dict]:
+           last_value: jax.Array, key: jax.Array, policy_mask: jax.Array | None = None,
+           shard_minibatches: Callable[[Any], Any] | None = None) -> tuple[AgentState, dict]:
     """One PPO update from a rollout: GAE -> advantage normalisation -> update_epochs passes of
     num_minibatches shuffled minibatches of the T*B samples (recurrent network: of the B env
     windows, the recurrence re-run over each from transitions.hidden[0]).
@@ -408,6 +409,9 @@ def update(cfg: PPOConfig, network: ActorCritic, agent_state: AgentState, transi
     ratio is exactly 1); the statistics then absorb transitions.obs (when cfg.normalize_obs).
     policy_mask [T, B] ({0,1}, optional) drops samples from the policy and entropy terms and
     the advantage statistics; the value loss keeps every sample.
+    shard_minibatches (optional; train.py's sharding over devices) places each epoch's shuffled
+    minibatches [num_minibatches, n, ...], splitting axis 1, so every device computes the
+    gradient of its share of a minibatch and XLA all-reduces them.
     Returns (agent_state, metrics): float32 [] policy_loss, value_loss, entropy, approx_kl,
     clip_frac, grad_norm (before clipping; means over minibatch steps), explained_variance
     (of the returns by the rollout's values; 0 when the returns are constant) and nonfinite
@@ -454,6 +458,8 @@ def update(cfg: PPOConfig, network: ActorCritic, agent_state: AgentState, transi
     def epoch(carry, epoch_key):
         order = jax.random.permutation(epoch_key, size)
         minibatches = jax.tree.map(lambda x: x[order].reshape((cfg.num_minibatches, -1) + x.shape[1:]), batch)
+        if shard_minibatches is not None:
+            minibatches = shard_minibatches(minibatches)
         return jax.lax.scan(minibatch_step, carry, minibatches)
 
     (params, opt_state), terms = jax.lax.scan(epoch, (agent_state.params, agent_state.opt_state),

@@ -181,7 +181,9 @@ class NavEnv:
         v.require(isinstance(config, NavEnvConfig), "nav", f"must be a NavEnvConfig, got {type(config).__name__}")
         self.layout = layout = _Layout.build(config.hfield_upsample)
         self.mj_model = _build_model(layout, config.control_dt / config.substeps)
-        self.sys = mjx.put_model(self.mj_model)
+        # this process's first device, not jax.devices()[0]: under jax.distributed that one
+        # belongs to host 0, and closing over it fails on every other host
+        self.sys = mjx.put_model(self.mj_model, device=jax.local_devices()[0])
         self.n_substeps = config.substeps
         self.observation_size = FRAME_SIZE * config.frame_stack
         self._corridor_high = jnp.asarray(layout.corridor_high())
@@ -192,7 +194,7 @@ class NavEnv:
         self._corridor_scene = lidar.Scene(**rows, dropped=np.int32(0))
         at_rest = mujoco.MjData(self.mj_model)  # at the origin of the empty heightfield: no contact
         mujoco.mj_forward(self.mj_model, at_rest)
-        self._data_template = mjx.put_data(self.mj_model, at_rest)
+        self._data_template = mjx.put_data(self.mj_model, at_rest, device=jax.local_devices()[0])
 
     # ---- the world of a task ----------------------------------------------------------------
 

@@ -146,14 +146,15 @@ class QuadrupedEnv:
         self.config = config if config is not None else QuadrupedEnvConfig()
         self.terrain_config = terrain_config if terrain_config is not None else TerrainConfig()
         self.mj_model = build_mj_model(self.terrain_config)
-        self.sys = mjx.put_model(self.mj_model, impl="jax")
+        # this process's first device (under jax.distributed, jax.devices()[0] is host 0's)
+        self.sys = mjx.put_model(self.mj_model, impl="jax", device=jax.local_devices()[0])
         steps = self.config.control_dt / self.mj_model.opt.timestep
         v.require(abs(steps - round(steps)) < 1e-6, "quadruped.control_dt",
                   f"must be a multiple of the physics timestep {self.mj_model.opt.timestep}")
         self.n_substeps = int(round(steps))
         self.torque_limit = jnp.asarray(self.mj_model.actuator_ctrlrange[:, 1], jnp.float32)
         self.default_pose = jnp.asarray(DEFAULT_POSE)
-        self._data0 = mjx.make_data(self.sys)
+        self._data0 = mjx.make_data(self.sys, device=jax.local_devices()[0])
         self.n_contacts = int(self._data0._impl.contact.dist.shape[0])
         gid = functools.partial(mujoco.mj_name2id, self.mj_model, mujoco.mjtObj.mjOBJ_GEOM)
         self._feet = jnp.array([gid(f) for f in FEET])
