@@ -46,3 +46,25 @@ def test_ppo_vs_brax_runs_both_trainers_on_the_same_batch(tmp_path):
     assert steps[0] == steps[1] and len(steps[0]) == 3 and steps[0][0] == 0
     for side in ("ours", "brax"):
         assert result[side]["sps"] > 0 and result[side]["time_to_target_s"] is not None
+
+
+def test_vae_quality_sweep(barn_npz, tmp_path, capsys):
+    """vae_quality: two settings of a --sweep on top of --set overrides give one line and one
+    result each, with the overrides applied and every score in range."""
+    vq = _load("vae_quality")
+    out = tmp_path / "vq.json"
+    results = vq.main(["--set", "steps=2", "log_every=2", "widths=4/8", "hidden=16", "latent_dim=8", "batch_size=4",
+                       "kl_warmup_steps=0", "synthetic_tasks=4", "--sweep", "beta=0.5,0.05", "--prior", "4",
+                       "--held-out", "4", "--data", str(barn_npz), "--json", str(out)])
+    lines = [line for line in capsys.readouterr().out.splitlines() if line.startswith("beta=")]
+    assert [line.split(":")[0] for line in lines] == ["beta=0.5", "beta=0.05"]
+    saved = json.loads(out.read_text())["results"]
+    assert [r["vae"]["beta"] for r in saved] == [0.5, 0.05] == [r["setting"]["beta"] for r in results]
+    for r in saved:
+        assert r["vae"]["widths"] == [4, 8] and r["vae"]["steps"] == 2
+        for name in ("iou", "iou_best", "iou_train", "prior_solvable", "prior_replaced", "prior_density", "d_nav_ks"):
+            assert 0.0 <= r[name] <= 1.0, name
+        assert r["iou_best"] >= r["iou"]  # the default threshold is on the searched grid
+        assert r["prior_replaced"] <= 1.0 - r["prior_solvable"] + 1e-9
+    with pytest.raises(SystemExit, match="unknown VAEConfig field 'betta'"):
+        vq.parse_assignments(["betta=0.1"], many=True)

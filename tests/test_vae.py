@@ -25,8 +25,10 @@ HELD_OUT = 50
 # The CPU quality run: small enough to train in well under a minute on two cores.
 QUICK = {"vae.widths": (16, 32, 64), "vae.hidden": 256, "vae.batch_size": 32, "vae.steps": 500,
          "vae.log_every": 250, "vae.kl_warmup_steps": 200, "vae.beta": 0.3, "vae.synthetic_tasks": 0}
-# The slow quality run (~4 min on two cores): 5000 generated maps beside the 200 real ones.
-SLOW = {**QUICK, "vae.steps": 6000, "vae.log_every": 1000, "vae.beta": 0.1, "vae.synthetic_tasks": 5000}
+# The slow quality run (~8 min on two idle cores): 20000 generated maps beside the 200 real ones
+# (192k draws, 10 passes over the set: see VAEConfig.synthetic_tasks).
+SLOW = {**QUICK, "vae.steps": 6000, "vae.log_every": 1000, "vae.kl_warmup_steps": 500, "vae.beta": 0.1,
+        "vae.synthetic_tasks": 20_000}
 TINY = {"vae.widths": (4, 8), "vae.hidden": 16, "vae.latent_dim": 8, "vae.batch_size": 4, "vae.steps": 3,
         "vae.log_every": 3, "vae.kl_warmup_steps": 0, "vae.synthetic_tasks": 0}
 
@@ -126,13 +128,44 @@ def test_training_lowers_the_loss(quick):
     assert curve["recon"][-100:].mean() < 0.7 * curve["recon"][:20].mean()
 
 
+@settings(max_examples=20, deadline=None)
+@given(seed=st.integers(0, 2 ** 31 - 1), scale=st.floats(0.0, 30.0), density=st.floats(0.0, 1.0))
+def test_soft_jaccard_matches_numpy(seed, scale, density):
+    """soft_jaccard_loss against a float64 NumPy reference, empty and saturated maps included."""
+    rng = np.random.default_rng(seed)
+    logits = (rng.normal(size=(5, 6, 7, 1)) * scale).astype(np.float32)
+    target = (rng.random((5, 6, 7, 1)) < density).astype(np.float32)
+    p = 1.0 / (1.0 + np.exp(-logits.astype(np.float64)))
+    inter = (p * target).sum((1, 2, 3))
+    union = p.sum((1, 2, 3)) + target.sum((1, 2, 3)) - inter
+    want = 1.0 - np.where(union > 0, inter / np.maximum(union, 1e-300), 1.0)
+    got = np.asarray(vae.soft_jaccard_loss(jnp.asarray(logits), jnp.asarray(target)))
+    np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-5)
+    assert ((got >= -1e-6) & (got <= 1 + 1e-6)).all()
+
+
+def test_iou_loss_term_enters_the_objective():
+    """The training loss's reconstruction term: the Bernoulli NLL, plus vae.iou_loss_weight
+    times the soft-Jaccard loss when the weight is set."""
+    rng = np.random.default_rng(0)
+    logits = jnp.asarray(rng.normal(size=(3, 30, 30, 1)) * 3, jnp.float32)
+    target = jnp.asarray(rng.random((3, 30, 30, 1)) < 0.2, jnp.float32)
+    cfg = gj.Config()
+    nll = np.asarray(vae._recon_nll(cfg, logits, target))
+    np.testing.assert_allclose(vae._recon_loss(cfg, logits, target), nll, rtol=1e-6)
+    weighted = cfg.override({"vae.iou_loss_weight": 1000.0})
+    jaccard = np.asarray(vae.soft_jaccard_loss(logits, target))
+    assert (jaccard > 0.5).all()
+    np.testing.assert_allclose(vae._recon_loss(weighted, logits, target), nll + 1000.0 * jaccard, rtol=1e-5)
+
+
 def test_quick_quality(quick, reference, split):
-    """QUICK (500 steps on the 200 real maps, ~30 s of CPU). Measured: held-out IoU 0.23;
-    prior decodes solvable before repair 1.00, after 1.00 (none replaced); density 0.058
-    (real 0.128); D_nav -0.19 (reference 0.13 +- 0.16): too few steps to place the obstacles
-    (sparse, easy maps), hence the slow test."""
+    """QUICK (500 steps on the 200 real maps, ~30 s of CPU). Measured: held-out IoU 0.29;
+    prior decodes solvable before repair 1.00, after 1.00 (none replaced); density 0.095
+    (real 0.128); D_nav -0.10 +- 0.12 (reference 0.13 +- 0.16): too few steps to place the
+    obstacles (sparse, easy maps), hence the slow test."""
     cfg, params, _ = quick
-    assert held_out_iou(cfg, params, split[1]) >= 0.18
+    assert held_out_iou(cfg, params, split[1]) >= 0.24
     prior = prior_decodes(cfg, params, reference)
     assert prior["kept"] >= 0.95
     assert prior["density"] > 0.02
@@ -140,18 +173,22 @@ def test_quick_quality(quick, reference, split):
 
 @pytest.mark.slow
 def test_slow_quality(reference, split):
-    """SLOW (6000 steps, 5000 generated maps beside the 200 real, ~4 min of CPU). Measured:
-    held-out IoU 0.38; prior decodes solvable before repair 0.85, after 1.00 (none
-    replaced); density 0.120 (real 0.128); D_nav 0.06 +- 0.10 (reference 0.13 +- 0.16).
-    The 0.85 IoU target is out of reach at latent 32 here: without generated maps the real
-    training maps are memorised (IoU 1.0) while held-out ones stay at 0.2; generated maps,
-    beta 0.1 and the 0.4 threshold bring held-out IoU to 0.34-0.38 (widths 16-32-64)."""
+    """SLOW (6000 steps, 20000 generated maps beside the 200 real, ~8 min of CPU). Measured:
+    held-out IoU 0.42; prior decodes solvable before repair 0.80, after 1.00 (none replaced);
+    density 0.151 (real 0.128); D_nav 0.09 +- 0.16 (reference 0.13 +- 0.16).
+    The 0.85 IoU target is out of reach at latent 32 (benchmarks/vae_quality.py, CPU, 2000
+    steps, best threshold): BARN maps are CA-smoothed noise whose variance spreads over
+    hundreds of principal components (PCA of 32 reaches IoU 0.35, of 256 0.84). Beta 0.01-0.1,
+    widths x2, residual decoder blocks, a soft-IoU loss term or optimising z per map
+    (the encoder's amortisation gap) move held-out IoU by at most 0.02 from 0.39-0.40;
+    latent 16 / 64 / 128 give 0.31 / 0.47 / 0.49. Real maps alone are memorised (training
+    maps 0.66, held-out 0.27), hence the generated ones."""
     cfg = gj.Config().override(SLOW)
     params = vae.train_vae(cfg, reference, jax.random.key(0))
-    assert held_out_iou(cfg, params, split[1]) >= 0.35
+    assert held_out_iou(cfg, params, split[1]) >= 0.40
     prior = prior_decodes(cfg, params, reference)
-    assert prior["raw_solvable"] >= 0.75 and prior["kept"] >= 0.99
-    assert abs(prior["density"] - split[0][:, 1:-1].mean()) < 0.03
+    assert prior["raw_solvable"] >= 0.65 and prior["kept"] >= 0.99
+    assert abs(prior["density"] - split[0][:, 1:-1].mean()) < 0.04
     d_nav = np.asarray(jax.vmap(barn.difficulty)(prior["grids"])["D_nav"])
     d_ref = np.asarray(jax.vmap(barn.difficulty)(reference.grid)["D_nav"])
     assert np.isfinite(d_nav).all()
@@ -269,7 +306,8 @@ def test_bad_inputs(tiny, reference):
 
 
 @pytest.mark.parametrize("field,value", [("vae.latent_dim", 0), ("vae.widths", ()), ("vae.beta", -1.0),
-                                         ("vae.synthetic_tasks", -1), ("vae.threshold", 1.0), ("vae.learning_rate", float("nan"))])
+                                         ("vae.synthetic_tasks", -1), ("vae.threshold", 1.0), ("vae.learning_rate", float("nan")),
+                                         ("vae.iou_loss_weight", -1.0)])
 def test_config_validation(field, value):
     with pytest.raises(gj.ConfigError, match=field.replace(".", r"\.")):
         gj.Config().override({field: value})

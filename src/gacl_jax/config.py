@@ -232,7 +232,8 @@ def _tiny(env: str) -> Config:
 def _quick(env: str) -> Config:
     return Config(env=env, num_envs=16, rollout_steps=32, num_outer_steps=40,
                   curriculum=CurriculumConfig(teacher_horizon=4),
-                  vae=VAEConfig(steps=1500, widths=(16, 32, 64), hidden=256, kl_warmup_steps=300, log_every=500),
+                  vae=VAEConfig(steps=1500, widths=(16, 32, 64), hidden=256, kl_warmup_steps=300, log_every=500,
+                                synthetic_tasks=5000),
                   student=PPOConfig(learning_rate=3e-4, update_epochs=5, hidden_sizes=(128, 128)))
 
 

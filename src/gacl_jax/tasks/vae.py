@@ -43,17 +43,40 @@ _CHECKPOINT_FORMAT = "gacl_jax.task_vae/1"
 class VAEConfig:
     """The task VAE and its training.
 
-    latent_dim: size L of the latent space the teacher acts in.
+    latent_dim: size L of the latent space the teacher acts in (the paper's 32). It bounds the
+      held-out reconstruction: BARN maps are CA-smoothed noise (~170 nats a map by a context-model
+      code length) whose variance spreads over hundreds of principal components (the first 32
+      hold 22 %), so a 32-d VAE reconstructs held-out maps at IoU ~0.4 whatever its beta, width
+      or loss, and only a larger latent lifts it (benchmarks/vae_quality.py; numbers in the
+      docstring of tests/test_vae.py's slow test).
     widths: channels of the convolutional stages; each stage halves the image side.
     hidden: width of the dense layer between the convolutions and the latent.
     steps, batch_size, learning_rate: adam steps (cosine-decayed to 5 % of learning_rate).
     beta: weight of the KL term (beta-VAE); kl_warmup_steps: beta ramps up linearly from 0.
+      Held-out IoU is the same for beta in [0.01, 0.1] (the decoder, not the KL, limits it) and
+      falls above (0.3: -0.01, 1.0: -0.05); of those, 0.1 has the smallest KL (78 nats a map vs
+      126 at 0.01), with prior decodes as often solvable before repair (0.94 vs 0.96).
     synthetic_tasks: tasks of the project's generator (`barn.generate` / `terrain.generate`,
-      whose statistics match the real maps) added to the training set: with few real tasks
-      they keep the VAE from memorising them and raise its held-out reconstruction.
-    threshold: a decoded nav cell is an obstacle where its probability exceeds this. 0.4, not
-      0.5: the decoder is unsure near obstacle edges, and p > 0.5 fills maps too sparsely
-      (measured: density 0.081 vs the real 0.127, held-out IoU 0.26; p > 0.4: 0.116, 0.34).
+      whose statistics match the real maps) added to the training set. The VAE memorises a
+      set it passes over too often (2000 steps of 32, held-out IoU at the best threshold: 200
+      real maps alone, 320 passes: 0.27, the training maps 0.66; + 500 generated, 91 passes:
+      0.34; + 5000 or 20000, 12 or 3 passes: 0.39). The default, 20000 (72 MB of float32
+      images; at the default 20000 steps of 64 that is 65 passes where 5000 meant 250), is the
+      largest set measured (6000 steps of 32 with it: held-out IoU 0.42); more, e.g. 100000 for
+      13 passes, is untested at full size. Scale it with steps * batch_size (the quick preset
+      keeps 5000).
+    threshold: a decoded nav cell is an obstacle where its probability exceeds this. 0.3
+      maximised held-out IoU in every run of the study (best of a 0.05 grid: 0.25-0.3; 6000
+      steps: IoU 0.416 at 0.3, 0.383 at 0.4) and brings the prior decodes' D_nav nearest the
+      reference's (Kolmogorov-Smirnov distance 0.16 vs 0.21 at 0.4), at some density (0.160 vs
+      0.122 at 0.4; real 0.128).
+    (Numbers above: a CPU study with benchmarks/vae_quality.py, 2000-6000 steps of 32, widths
+    16-32-64, hidden 256, the 50 real maps of tests/test_vae.py held out; not yet measured at
+    these defaults.)
+    iou_loss_weight: nav only: weight (nats per map) of a soft-Jaccard loss added to the
+      Bernoulli NLL. 1000 raised held-out IoU by 0.02 (0.035 at p > 0.4), mostly in the rows
+      next to the walls, but made prior decodes denser (0.19-0.22) and less often solvable
+      before repair (0.73-0.79 vs 0.86-0.91): off by default.
     log_every: steps between progress lines of a verbose `train_vae`.
     floor_scale, ceiling_scale: metres per unit of the normalised terrain channels.
     height_noise_std: std (normalised units) of the Gaussian likelihood of terrain heights.
@@ -67,12 +90,13 @@ class VAEConfig:
     learning_rate: float = 1e-3
     beta: float = 0.1
     kl_warmup_steps: int = 2_000
-    synthetic_tasks: int = 5_000
-    threshold: float = 0.4
+    synthetic_tasks: int = 20_000
+    threshold: float = 0.3
     log_every: int = 1_000
     floor_scale: float = 0.5
     ceiling_scale: float = 1.0
     height_noise_std: float = 0.05
+    iou_loss_weight: float = 0.0
 
     def __post_init__(self):
         v.positive("vae.latent_dim", self.latent_dim, integer=True)
@@ -91,6 +115,7 @@ class VAEConfig:
                   f"must be an integer >= 0, got {self.synthetic_tasks!r}")
         v.require(isinstance(self.threshold, float) and 0.0 < self.threshold < 1.0, "vae.threshold",
                   f"must be a float in (0, 1), got {self.threshold!r}")
+        v.non_negative("vae.iou_loss_weight", self.iou_loss_weight)
         v.positive("vae.log_every", self.log_every, integer=True)
         v.positive("vae.floor_scale", self.floor_scale)
         v.positive("vae.ceiling_scale", self.ceiling_scale)
@@ -279,6 +304,26 @@ def _recon_nll(cfg, out, target):
     return -distrax.Normal(out, sigma).log_prob(target).sum((1, 2, 3))
 
 
+def _recon_loss(cfg, out, target):
+    """The reconstruction term of the training loss per task [n]: `_recon_nll`, plus
+    vae.iou_loss_weight * `soft_jaccard_loss` for nav."""
+    nll = _recon_nll(cfg, out, target)
+    if cfg.env == "nav" and cfg.vae.iou_loss_weight:
+        return nll + cfg.vae.iou_loss_weight * soft_jaccard_loss(out, target)
+    return nll
+
+
+def soft_jaccard_loss(logits, target):
+    """1 - soft IoU per map [n] of sigmoid(logits) against target, both [n, H, W, C]:
+    1 - sum(p t) / (sum(p) + sum(t) - sum(p t)), 0 for two empty maps. Hand-written:
+    optax.losses.dice_loss(alpha=1, beta=1) computes it only in optax releases newer than the
+    0.2.5 that pyproject allows (its alpha and beta came in late 2025)."""
+    p = jax.nn.sigmoid(logits)
+    inter = (p * target).sum((1, 2, 3))
+    union = p.sum((1, 2, 3)) + target.sum((1, 2, 3)) - inter
+    return 1.0 - jnp.where(union > 0, inter / jnp.where(union > 0, union, 1.0), 1.0)
+
+
 # ---- training -------------------------------------------------------------------------------
 
 
@@ -337,9 +382,10 @@ def _train_step(cfg, carry, data, key):
 
     def loss_fn(params, batch, key, beta):
         out, mean, logvar = vae.apply(params, _pad(lay, batch), key)
-        recon = _recon_nll(cfg, _crop(lay, out), batch)
+        out = _crop(lay, out)
         kl = _posterior(mean, logvar).kl_divergence(prior)
-        return jnp.mean(recon + beta * kl), (jnp.mean(recon), jnp.mean(kl))
+        loss = jnp.mean(_recon_loss(cfg, out, batch) + beta * kl)
+        return loss, (jnp.mean(_recon_nll(cfg, out, batch)), jnp.mean(kl))
 
     k_idx, k_aug, k_z = jax.random.split(key, 3)
     batch = _mirror(lay, data[jax.random.randint(k_idx, (vc.batch_size,), 0, data.shape[0])], k_aug)
