@@ -1,24 +1,15 @@
 """benchmarks/ scripts run end to end at tiny sizes (their numbers are not checked: speed is
 never asserted), called in-process through their `main(argv)`."""
-import importlib.util
 import json
-import pathlib
 
 import pytest
 
-BENCHMARKS = pathlib.Path(__file__).resolve().parents[1] / "benchmarks"
-
-
-def _load(name: str):
-    spec = importlib.util.spec_from_file_location(name, BENCHMARKS / f"{name}.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+import scripts
 
 
 def test_train_throughput_compare_plain_needs_devices():
     with pytest.raises(SystemExit):
-        _load("train_throughput").main(["--compare-plain"])
+        scripts.load("train_throughput", "benchmarks").main(["--compare-plain"])
 
 
 @pytest.mark.slow
@@ -26,9 +17,9 @@ def test_train_throughput_times_the_one_device_mesh_beside_the_plain_program(tmp
     """--devices 1 --compare-plain: one row of the plain program, one of the sharded one, in
     that order, and the sharded row's chunk-time ratio to the plain one."""
     out = tmp_path / "rows.json"
-    _load("train_throughput").main(["--env", "nav", "--methods", "base", "--envs", "4", "--rollout-steps", "4",
-                                    "--outer-steps", "1", "--repeats", "1", "--devices", "1", "--compare-plain",
-                                    "--json", str(out)])
+    scripts.load("train_throughput", "benchmarks").main([
+        "--env", "nav", "--methods", "base", "--envs", "4", "--rollout-steps", "4", "--outer-steps", "1",
+        "--repeats", "1", "--devices", "1", "--compare-plain", "--json", str(out)])
     plain, sharded = json.loads(out.read_text())
     assert (plain["num_devices"], sharded["num_devices"]) == (None, 1)
     assert sharded["vs_plain"] == pytest.approx(sharded["chunk_s_median"] / plain["chunk_s_median"])
@@ -39,8 +30,9 @@ def test_train_throughput_times_the_one_device_mesh_beside_the_plain_program(tmp
 def test_ppo_vs_brax_runs_both_trainers_on_the_same_batch(tmp_path):
     """Both sides evaluated at the same env-step counts; the target return is reached by both."""
     out = tmp_path / "side_by_side.json"
-    _load("ppo_vs_brax").main(["--env", "nav", "--preset", "tiny", "--outer-steps", "2", "--evals", "3",
-                               "--eval-tasks", "4", "--json", str(out)])
+    scripts.load("ppo_vs_brax", "benchmarks").main([
+        "--env", "nav", "--preset", "tiny", "--outer-steps", "2", "--evals", "3", "--eval-tasks", "4",
+        "--json", str(out)])
     result = json.loads(out.read_text())
     steps = [[pt["env_steps"] for pt in result[side]["curve"]] for side in ("ours", "brax")]
     assert steps[0] == steps[1] and len(steps[0]) == 3 and steps[0][0] == 0
@@ -51,7 +43,7 @@ def test_ppo_vs_brax_runs_both_trainers_on_the_same_batch(tmp_path):
 def test_vae_quality_sweep(barn_npz, tmp_path, capsys):
     """vae_quality: two settings of a --sweep on top of --set overrides give one line and one
     result each, with the overrides applied and every score in range."""
-    vq = _load("vae_quality")
+    vq = scripts.load("vae_quality", "benchmarks")
     out = tmp_path / "vq.json"
     results = vq.main(["--set", "steps=2", "log_every=2", "widths=4/8", "hidden=16", "latent_dim=8", "batch_size=4",
                        "kl_warmup_steps=0", "synthetic_tasks=4", "--sweep", "beta=0.5,0.05", "--prior", "4",
