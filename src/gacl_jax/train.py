@@ -22,7 +22,8 @@ teacher) is replicated. XLA runs each device's share of the env physics and the 
 rollouts, and turns means over the env batch into all-reduces. Each PPO epoch shuffles the
 whole batch (one permutation, as on one device), then splits every minibatch over the devices
 (`ppo.update(shard_minibatches=...)`), so each device takes the gradient of its share and XLA
-all-reduces the gradients. The arithmetic is that of one device, up to the order of float sums. With `num_devices=None` (the default) no mesh and no constraint enter the program.
+all-reduces the gradients. The arithmetic is that of one device, up to the order of float sums.
+With `num_devices=None` (the default) no mesh and no constraint enter the program.
 
 Sweeps: `train(key, hparams)` takes the SWEEPABLE hyperparameters as traced numbers kept in the
 train state, so `jax.vmap(train)(keys, hparams)` runs several values (times seeds) in one
