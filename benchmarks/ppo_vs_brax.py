@@ -22,7 +22,8 @@ the final observation's value; and brax carries env states across updates where 
 step of ours starts fresh episodes.
 
 Both sides are evaluated at the same env-step counts on the same `--eval-tasks` held-out tasks
-of the deployment generator (one episode each, deterministic actions, `evaluate.run_episodes`);
+(the deployment generator under the library's reserved seed, as `gj.evaluate` draws them; one
+episode each, deterministic actions, `evaluate.run_episodes`);
 evaluation time is excluded from the wall times. The first chunk of each side holds its compile
 (reported apart); SPS is the student's env steps over the remaining chunks' training time.
 "Time to return R" is when each side's evaluation first reaches R = the lower of the two best
@@ -52,11 +53,9 @@ def time_to(curve: list[dict], target: float):
     return next((point["train_s"] for point in curve if point["return"] >= target), None)
 
 
-def run_ours(cfg, eval_tasks, chunks: int, steps_per_chunk: int, key) -> dict:
-    import gacl_jax as gj
+def run_ours(cfg, train, eval_tasks, chunks: int, steps_per_chunk: int, key) -> dict:
     from gacl_jax.agents import ppo
 
-    train = gj.make_train(cfg)
     state = jax.jit(train.init)(key)
     run = jax.jit(lambda s: train.run(s, steps_per_chunk), donate_argnums=0)
     act = jax.jit(lambda agent, obs, k: ppo.act(cfg.student, train.network, agent, obs, k, deterministic=True)[0])
@@ -73,7 +72,7 @@ def run_ours(cfg, eval_tasks, chunks: int, steps_per_chunk: int, key) -> dict:
         curve.append({"env_steps": i * per_chunk, "train_s": train_s, **metrics})
         print(f"ours   {i * per_chunk:>11,} steps {train_s:8.1f} s  return {metrics['return']:8.3f}", flush=True)
     return {"curve": curve, "first_chunk_s": chunk_s[0], "sps": per_chunk * (chunks - 1) / sum(chunk_s[1:])
-            if chunks > 1 else per_chunk / chunk_s[0], "train": train}
+            if chunks > 1 else per_chunk / chunk_s[0]}
 
 
 def run_brax(cfg, train, eval_tasks, chunks: int, steps_per_chunk: int, seed: int) -> dict:
@@ -124,21 +123,22 @@ def main(argv=None) -> dict:
     p.add_argument("--outer-steps", type=int, default=200, help="training length, in our outer steps")
     p.add_argument("--evals", type=int, default=9, help="evaluation points, the untrained policy included")
     p.add_argument("--eval-tasks", type=int, default=128)
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0, help="of both trainers")
     p.add_argument("--json", default=None)
     args = p.parse_args(argv)
     if args.evals < 2 or args.outer_steps % (args.evals - 1):
         p.error("--evals must be >= 2 and --outer-steps a multiple of --evals - 1")
 
     import gacl_jax as gj
+    from gacl_jax.evaluate import held_out_tasks
 
     overrides = dict(item.split("=", 1) for item in args.set)  # strings: Config.override converts them
     cfg = gj.Config.preset(args.env, args.preset, method="base", num_outer_steps=args.outer_steps, **overrides)
     chunks, per = args.evals - 1, args.outer_steps // (args.evals - 1)
-    env = gj.envs.make(args.env)
-    eval_tasks = env.sample_target_tasks(jax.random.key(10_000 + args.seed), args.eval_tasks)
-    ours = run_ours(cfg, eval_tasks, chunks, per, jax.random.key(args.seed))
-    theirs = run_brax(cfg, ours.pop("train"), eval_tasks, chunks, per, args.seed)
+    train = gj.make_train(cfg)
+    eval_tasks = held_out_tasks(cfg, args.eval_tasks, reference=train.reference)
+    ours = run_ours(cfg, train, eval_tasks, chunks, per, jax.random.key(args.seed))
+    theirs = run_brax(cfg, train, eval_tasks, chunks, per, args.seed)
     target = min(max(pt["return"] for pt in side["curve"]) for side in (ours, theirs))
     result = {"device": jax.devices()[0].device_kind, "jax": jax.__version__, "env": args.env,
               "preset": args.preset, "num_envs": cfg.num_envs, "rollout_steps": cfg.rollout_steps,
