@@ -3,6 +3,7 @@ physics of the same model (vmapped `mjx.step` x n_substeps, random ctrl, per-env
 
     python benchmarks/env_throughput.py --env nav --batch 1024 4096 16384 32768 --steps 50 \\
         [--brax-ant] [--json results.json]
+    python benchmarks/env_throughput.py --env quadruped --contacts full feet --batch 4096
 
 Works for any env of `gacl_jax.envs.make` that exposes `sys`, `mj_model`, `n_substeps` and
 `model_for_task(task)` (nav and quadruped). The per-env physics models batch only the model
@@ -26,6 +27,7 @@ from mujoco import mjx
 
 import gacl_jax as gj
 from gacl_jax.envs.navigation import NavEnv
+from gacl_jax.envs.quadruped import CONTACT_SETS, QuadrupedEnvConfig
 
 
 def timed(fn, *args, steps: int) -> dict:
@@ -111,12 +113,15 @@ def sample_tasks(env, key, n: int):
                             path=-jnp.ones((n, barn.MAX_PATH, 2), jnp.int32), path_length=jnp.zeros(n, jnp.int32))
 
 
-def bench_env(name: str, batch: int, steps: int, seed: int = 0) -> dict:
-    env = gj.envs.make(name)
+def bench_env(name: str, batch: int, steps: int, seed: int = 0, contacts: str | None = None) -> dict:
+    """contacts: the quadruped's contact set (QuadrupedEnvConfig.contacts); None for the env's default."""
+    config = None if contacts is None else QuadrupedEnvConfig(contacts=contacts)
+    env = gj.envs.make(name, config)
     key_tasks, key_reset, key_run = jax.random.split(jax.random.key(seed), 3)
     tasks = sample_tasks(env, key_tasks, batch)
     state = jax.jit(jax.vmap(env.reset))(jax.random.split(key_reset, batch), tasks)
-    out = {"env": name, "batch": batch, "n_substeps": env.n_substeps}
+    out = {"env": name if contacts is None else f"{name}[{contacts}]", "batch": batch,
+           "n_substeps": env.n_substeps}
     t = timed(env_rollout(env, steps), state, key_run, steps=steps)
     out.update(env_compile_s=t["compile_s"], env_steps_per_s=batch * steps / t["run_s"])
     leaves, model_of = per_task_models(env, tasks)
@@ -162,8 +167,12 @@ def main(argv=None) -> list[dict]:
     parser.add_argument("--batch", type=int, nargs="+", default=[1024])
     parser.add_argument("--steps", type=int, default=50, help="env steps per timed call")
     parser.add_argument("--brax-ant", action="store_true", help="also time brax's MJX ant (flat floor)")
+    parser.add_argument("--contacts", nargs="+", choices=CONTACT_SETS,
+                        help="quadruped: time each of these contact sets (default: the env's)")
     parser.add_argument("--json", type=pathlib.Path, help="write the results here")
     args = parser.parse_args(argv)
+    if args.contacts and args.env != "quadruped":
+        parser.error("--contacts applies to --env quadruped")
 
     results = []
     print(f"# {jax.devices()[0].device_kind} ({jax.default_backend()}), jax {jax.__version__}, "
@@ -171,7 +180,7 @@ def main(argv=None) -> list[dict]:
     print(f"{'env':<10} {'batch':>6} {'substeps':>8} {'compile s':>9} {'env steps/s':>12} "
           f"{'phys compile s':>14} {'physics steps/s':>15} {'substeps/s':>12}")
     for batch in args.batch:
-        rows = [bench_env(args.env, batch, args.steps)]
+        rows = [bench_env(args.env, batch, args.steps, contacts=c) for c in args.contacts or [None]]
         if args.brax_ant:
             rows.append(bench_brax_ant(batch, args.steps))
         for r in rows:

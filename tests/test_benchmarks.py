@@ -40,6 +40,17 @@ def test_ppo_vs_brax_runs_both_trainers_on_the_same_batch(tmp_path):
         assert result[side]["sps"] > 0 and result[side]["time_to_target_s"] is not None
 
 
+@pytest.mark.slow
+def test_env_throughput_times_each_quadruped_contact_set(tmp_path):
+    out = tmp_path / "env.json"
+    scripts.load("env_throughput", "benchmarks").main([
+        "--env", "quadruped", "--contacts", "feet", "--batch", "2", "--steps", "1", "--json", str(out)])
+    (row,) = json.loads(out.read_text())["results"]
+    assert row["env"] == "quadruped[feet]" and row["env_steps_per_s"] > 0 and row["physics_env_steps_per_s"] > 0
+    with pytest.raises(SystemExit):
+        scripts.load("env_throughput", "benchmarks").main(["--env", "nav", "--contacts", "feet"])
+
+
 def test_vae_quality_sweep(barn_npz, tmp_path, capsys):
     """vae_quality: two settings of a --sweep on top of --set overrides give one line and one
     result each, with the overrides applied and every score in range."""

@@ -174,6 +174,38 @@ def test_scene_filters_contacts():
     assert not collide(gid("FR_calf"), ceiling)
 
 
+def test_feet_contact_set():
+    """contacts="feet": feet with the floor and the trunk with the ceiling, nothing else; in C
+    MuJoCo the robot still stands on its feet under PD and a low ceiling still pushes the trunk."""
+    m = Q.build_mj_model(TC, contacts="feet")
+    gid = lambda n: mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, n)  # noqa: E731
+    floor, ceiling = gid("floor"), gid("ceiling")
+
+    def collide(a, b):
+        return bool((m.geom_contype[a] & m.geom_conaffinity[b]) | (m.geom_contype[b] & m.geom_conaffinity[a]))
+
+    pairs = {(mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, g), s) for g in range(m.ngeom)
+             for s, sid in (("floor", floor), ("ceiling", ceiling)) if g not in (floor, ceiling) and collide(g, sid)}
+    assert pairs == {(f, "floor") for f in Q.FEET} | {("trunk_front", "ceiling"), ("trunk_rear", "ceiling")}
+
+    def settle(gap):
+        flat = np.zeros(TC.grid_shape, np.float32)
+        m.hfield_data[:] = np.asarray(Q.hfield_elevations(_task(flat, flat + gap), TC))
+        d = mujoco.MjData(m)
+        d.qpos[:] = [0.5, 0, 0.3, 1, 0, 0, 0, *Q.DEFAULT_POSE]
+        cfg, lim = Q.QuadrupedEnvConfig(), m.actuator_ctrlrange[:, 1]
+        for _ in range(250):  # 1 s under the env's PD law
+            d.ctrl[:] = np.clip(cfg.kp * (Q.DEFAULT_POSE - d.qpos[7:]) - cfg.kd * d.qvel[6:], -lim, lim)
+            mujoco.mj_step(m, d)
+        return d.qpos[2]
+
+    open_z = settle(TC.free_gap)
+    assert 0.22 < open_z < 0.33, "the feet alone carry the robot"
+    assert settle(open_z + 0.02) < open_z - 0.03, "a ceiling below the trunk top pushes the trunk down"
+    feet, full = (Q.QuadrupedEnv(Q.QuadrupedEnvConfig(contacts=c)).n_contacts for c in ("feet", "full"))
+    assert feet < full / 3, (feet, full)
+
+
 def test_c_mujoco_collapses_without_torque_and_stands_with_pd():
     m = Q.build_mj_model(TC)  # flat floor (zeros), ceiling at its highest
     d = mujoco.MjData(m)

@@ -30,6 +30,7 @@ Observation (float32 [510]), in the body frame unless noted:
 
 Reward per step: progress_weight * (forward base displacement, m) + success_bonus on success
 - fall_penalty on a fall - collision_penalty if the trunk or a thigh touches floor or ceiling
+(contacts="feet": the trunk touches the ceiling)
 - torque_penalty * mean((torque / limit)^2) - action_rate_penalty * mean((a - a_prev)^2).
 An episode ends on success (base x >= goal x), a fall (base below fall_height above the floor
 under it, tilt beyond max_tilt, leaving the corridor, or a non-finite physics state), or the
@@ -59,6 +60,7 @@ ASSET = pathlib.Path(__file__).parent / "assets" / "quadruped.xml"
 DEFAULT_POSE = np.array([0.0, 0.9, -1.8] * 4, np.float32)  # (abduction, hip, knee) for FR, FL, RR, RL
 FEET = ("FR_foot", "FL_foot", "RR_foot", "RL_foot")
 BUMPERS = ("trunk_front", "trunk_rear", "FR_thigh", "FL_thigh", "RR_thigh", "RL_thigh")
+CONTACT_SETS = ("full", "feet")
 _HFIELD_BASE = 0.1  # depth of the heightfield prisms below their surface (m)
 
 
@@ -68,6 +70,7 @@ class QuadrupedEnvConfig:
 
     episode_length: int = 1000  # control steps (20 s at 50 Hz)
     control: str = "torque"  # "torque" (the paper) or "pd"
+    contacts: str = "full"  # "full" (20 geom pairs) or "feet" (6; see build_mj_model)
     control_dt: float = 0.02  # 50 Hz; a whole number of 4 ms physics steps
     kp: float = 40.0  # PD gains of control="pd" (Nm/rad, Nm s/rad)
     kd: float = 1.0
@@ -89,6 +92,7 @@ class QuadrupedEnvConfig:
     def __post_init__(self):
         v.positive("quadruped.episode_length", self.episode_length, integer=True)
         v.one_of("quadruped.control", self.control, ("torque", "pd"))
+        v.one_of("quadruped.contacts", self.contacts, CONTACT_SETS)
         for name in ("control_dt", "kp", "pd_action_scale", "base_height", "fall_height", "max_tilt",
                      "scan_spacing"):
             v.positive(f"quadruped.{name}", getattr(self, name))
@@ -101,9 +105,23 @@ class QuadrupedEnvConfig:
                   "quadruped.scan_shape", f"must be two ints >= 1, got {s!r}")
 
 
-def build_mj_model(terrain_config: TerrainConfig = TerrainConfig()) -> mujoco.MjModel:
-    """The C MuJoCo model: the robot plus floor and ceiling heightfields on the task grid."""
+def build_mj_model(terrain_config: TerrainConfig = TerrainConfig(), contacts: str = "full") -> mujoco.MjModel:
+    """The C MuJoCo model: the robot plus floor and ceiling heightfields on the task grid.
+
+    contacts="full": the asset's filtering, 20 geom pairs (feet and calves with the floor,
+      trunk capsules and thighs with floor and ceiling).
+    contacts="feet": 6 pairs, as MuJoCo Playground's legged robots use: the feet with the floor
+      and the two trunk capsules with the ceiling. Calves and thighs pass through floor and
+      ceiling, and the trunk through the floor (a trunk that low is a fall anyway: fall_height
+      0.10 m > the trunk radius 0.057 m). Cheaper physics at some loss of fidelity on rough
+      floors and low ceilings; the README lists it with the deviations.
+    """
+    v.one_of("quadruped.contacts", contacts, CONTACT_SETS)
     spec = mujoco.MjSpec.from_file(str(ASSET))
+    if contacts == "feet":
+        for geom in spec.geoms:
+            if geom.name.endswith(("calf", "thigh")):
+                geom.contype = 0
     nx, ny = terrain_config.grid_shape
     length, width = terrain_config.length, terrain_config.width
     lo, hi = terrain_config.floor_range
@@ -113,8 +131,8 @@ def build_mj_model(terrain_config: TerrainConfig = TerrainConfig()) -> mujoco.Mj
     spec.add_hfield(name="ceiling", nrow=nx, ncol=ny, size=[width / 2, length / 2, c_hi - c_lo, _HFIELD_BASE],
                     userdata=[0.0] * (nx * ny))
     spec.worldbody.add_geom(name="floor", type=mujoco.mjtGeom.mjGEOM_HFIELD, hfieldname="floor",
-                            pos=[length / 2, 0.0, lo], contype=0, conaffinity=3, condim=3,
-                            friction=[1.0, 0.02, 0.01], rgba=[0.55, 0.5, 0.42, 1])
+                            pos=[length / 2, 0.0, lo], contype=0, conaffinity=3 if contacts == "full" else 1,
+                            condim=3, friction=[1.0, 0.02, 0.01], rgba=[0.55, 0.5, 0.42, 1])
     r = np.sqrt(0.5)
     spec.worldbody.add_geom(name="ceiling", type=mujoco.mjtGeom.mjGEOM_HFIELD, hfieldname="ceiling",
                             pos=[length / 2, 0.0, c_hi], quat=[0.0, r, r, 0.0], contype=0, conaffinity=2,
@@ -145,7 +163,7 @@ class QuadrupedEnv:
     def __init__(self, config: QuadrupedEnvConfig | None = None, terrain_config: TerrainConfig | None = None):
         self.config = config if config is not None else QuadrupedEnvConfig()
         self.terrain_config = terrain_config if terrain_config is not None else TerrainConfig()
-        self.mj_model = build_mj_model(self.terrain_config)
+        self.mj_model = build_mj_model(self.terrain_config, self.config.contacts)
         # this process's first device (under jax.distributed, jax.devices()[0] is host 0's)
         self.sys = mjx.put_model(self.mj_model, impl="jax", device=jax.local_devices()[0])
         steps = self.config.control_dt / self.mj_model.opt.timestep
