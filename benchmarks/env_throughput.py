@@ -3,7 +3,8 @@ physics of the same model (vmapped `mjx.step` x n_substeps, random ctrl, per-env
 
     python benchmarks/env_throughput.py --env nav --batch 1024 4096 16384 32768 --steps 50 \\
         [--brax-ant] [--json results.json]
-    python benchmarks/env_throughput.py --env quadruped --contacts full feet --batch 4096
+    python benchmarks/env_throughput.py --env quadruped --batch 4096 --variant contacts=full \
+        --variant contacts=feet --variant contacts=feet,solver_iterations=1,ls_iterations=5
 
 Works for any env of `gacl_jax.envs.make` that exposes `sys`, `mj_model`, `n_substeps` and
 `model_for_task(task)` (nav and quadruped). The per-env physics models batch only the model
@@ -14,6 +15,7 @@ apart); nothing here needs a GPU, but the numbers only mean something on one.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import pathlib
 import platform
@@ -27,7 +29,7 @@ from mujoco import mjx
 
 import gacl_jax as gj
 from gacl_jax.envs.navigation import NavEnv
-from gacl_jax.envs.quadruped import CONTACT_SETS, QuadrupedEnvConfig
+from gacl_jax.envs.quadruped import QuadrupedEnvConfig
 
 
 def timed(fn, *args, steps: int) -> dict:
@@ -113,15 +115,31 @@ def sample_tasks(env, key, n: int):
                             path=-jnp.ones((n, barn.MAX_PATH, 2), jnp.int32), path_length=jnp.zeros(n, jnp.int32))
 
 
-def bench_env(name: str, batch: int, steps: int, seed: int = 0, contacts: str | None = None) -> dict:
-    """contacts: the quadruped's contact set (QuadrupedEnvConfig.contacts); None for the env's default."""
-    config = None if contacts is None else QuadrupedEnvConfig(contacts=contacts)
+def parse_variant(text: str) -> dict:
+    """'contacts=feet,solver_iterations=1' -> QuadrupedEnvConfig overrides (ints where they parse)."""
+    fields = {f.name for f in dataclasses.fields(QuadrupedEnvConfig)}
+    out = {}
+    for item in text.split(","):
+        name, sep, value = item.partition("=")
+        if not sep or name not in fields:
+            raise argparse.ArgumentTypeError(f"--variant: expected FIELD=VALUE of QuadrupedEnvConfig, got {item!r}")
+        out[name] = int(value) if value.lstrip("-").isdigit() else value
+    try:
+        QuadrupedEnvConfig(**out)
+    except ValueError as e:  # ConfigError: names the field and the bad value
+        raise argparse.ArgumentTypeError(str(e)) from e
+    return out
+
+
+def bench_env(name: str, batch: int, steps: int, seed: int = 0, variant: dict | None = None) -> dict:
+    """variant: QuadrupedEnvConfig overrides (quadruped only); None for the env's defaults."""
+    config = None if variant is None else QuadrupedEnvConfig(**variant)
     env = gj.envs.make(name, config)
     key_tasks, key_reset, key_run = jax.random.split(jax.random.key(seed), 3)
     tasks = sample_tasks(env, key_tasks, batch)
     state = jax.jit(jax.vmap(env.reset))(jax.random.split(key_reset, batch), tasks)
-    out = {"env": name if contacts is None else f"{name}[{contacts}]", "batch": batch,
-           "n_substeps": env.n_substeps}
+    label = name if variant is None else f"{name}[{','.join(f'{k}={x}' for k, x in variant.items())}]"
+    out = {"env": label, "batch": batch, "n_substeps": env.n_substeps, "n_contacts": getattr(env, "n_contacts", None)}
     t = timed(env_rollout(env, steps), state, key_run, steps=steps)
     out.update(env_compile_s=t["compile_s"], env_steps_per_s=batch * steps / t["run_s"])
     leaves, model_of = per_task_models(env, tasks)
@@ -167,12 +185,13 @@ def main(argv=None) -> list[dict]:
     parser.add_argument("--batch", type=int, nargs="+", default=[1024])
     parser.add_argument("--steps", type=int, default=50, help="env steps per timed call")
     parser.add_argument("--brax-ant", action="store_true", help="also time brax's MJX ant (flat floor)")
-    parser.add_argument("--contacts", nargs="+", choices=CONTACT_SETS,
-                        help="quadruped: time each of these contact sets (default: the env's)")
+    parser.add_argument("--variant", type=parse_variant, action="append",
+                        help="quadruped: time the env with these QuadrupedEnvConfig overrides, e.g. "
+                             "contacts=feet,solver_iterations=1 (repeatable; default: the env's defaults)")
     parser.add_argument("--json", type=pathlib.Path, help="write the results here")
     args = parser.parse_args(argv)
-    if args.contacts and args.env != "quadruped":
-        parser.error("--contacts applies to --env quadruped")
+    if args.variant and args.env != "quadruped":
+        parser.error("--variant applies to --env quadruped")
 
     results = []
     print(f"# {jax.devices()[0].device_kind} ({jax.default_backend()}), jax {jax.__version__}, "
@@ -180,7 +199,7 @@ def main(argv=None) -> list[dict]:
     print(f"{'env':<10} {'batch':>6} {'substeps':>8} {'compile s':>9} {'env steps/s':>12} "
           f"{'phys compile s':>14} {'physics steps/s':>15} {'substeps/s':>12}")
     for batch in args.batch:
-        rows = [bench_env(args.env, batch, args.steps, contacts=c) for c in args.contacts or [None]]
+        rows = [bench_env(args.env, batch, args.steps, variant=x) for x in args.variant or [None]]
         if args.brax_ant:
             rows.append(bench_brax_ant(batch, args.steps))
         for r in rows:

@@ -41,14 +41,18 @@ def test_ppo_vs_brax_runs_both_trainers_on_the_same_batch(tmp_path):
 
 
 @pytest.mark.slow
-def test_env_throughput_times_each_quadruped_contact_set(tmp_path):
+def test_env_throughput_times_each_quadruped_variant(tmp_path):
+    bench = scripts.load("env_throughput", "benchmarks")
     out = tmp_path / "env.json"
-    scripts.load("env_throughput", "benchmarks").main([
-        "--env", "quadruped", "--contacts", "feet", "--batch", "2", "--steps", "1", "--json", str(out)])
+    bench.main(["--env", "quadruped", "--variant", "contacts=feet,solver_iterations=1", "--batch", "2",
+                "--steps", "1", "--json", str(out)])
     (row,) = json.loads(out.read_text())["results"]
-    assert row["env"] == "quadruped[feet]" and row["env_steps_per_s"] > 0 and row["physics_env_steps_per_s"] > 0
-    with pytest.raises(SystemExit):
-        scripts.load("env_throughput", "benchmarks").main(["--env", "nav", "--contacts", "feet"])
+    assert row["env"] == "quadruped[contacts=feet,solver_iterations=1]" and row["n_contacts"] == 24
+    assert row["env_steps_per_s"] > 0 and row["physics_env_steps_per_s"] > 0
+    for bad in (["--env", "nav", "--variant", "contacts=feet"], ["--env", "quadruped", "--variant", "contact=feet"],
+                ["--env", "quadruped", "--variant", "solver_iterations=0"]):
+        with pytest.raises(SystemExit):
+            bench.main(bad)
 
 
 def test_vae_quality_sweep(barn_npz, tmp_path, capsys):

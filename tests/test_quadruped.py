@@ -206,6 +206,15 @@ def test_feet_contact_set():
     assert feet < full / 3, (feet, full)
 
 
+def test_solver_iterations_reach_the_mjx_model():
+    env = Q.QuadrupedEnv(Q.QuadrupedEnvConfig(solver_iterations=1, ls_iterations=5))
+    assert (env.mj_model.opt.iterations, env.mj_model.opt.ls_iterations) == (1, 5)
+    assert (int(env.sys.opt.iterations), int(env.sys.opt.ls_iterations)) == (1, 5)
+    for bad in ({"solver_iterations": 0}, {"ls_iterations": 1.5}, {"contacts": "none"}):
+        with pytest.raises(gj.ConfigError, match=f"quadruped.{next(iter(bad))}"):
+            Q.QuadrupedEnvConfig(**bad)
+
+
 def test_c_mujoco_collapses_without_torque_and_stands_with_pd():
     m = Q.build_mj_model(TC)  # flat floor (zeros), ceiling at its highest
     d = mujoco.MjData(m)

@@ -71,6 +71,8 @@ class QuadrupedEnvConfig:
     episode_length: int = 1000  # control steps (20 s at 50 Hz)
     control: str = "torque"  # "torque" (the paper) or "pd"
     contacts: str = "full"  # "full" (20 geom pairs) or "feet" (6; see build_mj_model)
+    solver_iterations: int = 4  # Newton iterations per physics step (MuJoCo Playground's Go1: 1)
+    ls_iterations: int = 8  # line-search steps per Newton iteration (Playground's Go1: 5)
     control_dt: float = 0.02  # 50 Hz; a whole number of 4 ms physics steps
     kp: float = 40.0  # PD gains of control="pd" (Nm/rad, Nm s/rad)
     kd: float = 1.0
@@ -93,6 +95,8 @@ class QuadrupedEnvConfig:
         v.positive("quadruped.episode_length", self.episode_length, integer=True)
         v.one_of("quadruped.control", self.control, ("torque", "pd"))
         v.one_of("quadruped.contacts", self.contacts, CONTACT_SETS)
+        v.positive("quadruped.solver_iterations", self.solver_iterations, integer=True)
+        v.positive("quadruped.ls_iterations", self.ls_iterations, integer=True)
         for name in ("control_dt", "kp", "pd_action_scale", "base_height", "fall_height", "max_tilt",
                      "scan_spacing"):
             v.positive(f"quadruped.{name}", getattr(self, name))
@@ -164,6 +168,8 @@ class QuadrupedEnv:
         self.config = config if config is not None else QuadrupedEnvConfig()
         self.terrain_config = terrain_config if terrain_config is not None else TerrainConfig()
         self.mj_model = build_mj_model(self.terrain_config, self.config.contacts)
+        self.mj_model.opt.iterations = self.config.solver_iterations
+        self.mj_model.opt.ls_iterations = self.config.ls_iterations
         # this process's first device (under jax.distributed, jax.devices()[0] is host 0's)
         self.sys = mjx.put_model(self.mj_model, impl="jax", device=jax.local_devices()[0])
         steps = self.config.control_dt / self.mj_model.opt.timestep
