@@ -3,7 +3,7 @@ physics of the same model (vmapped `mjx.step` x n_substeps, random ctrl, per-env
 
     python benchmarks/env_throughput.py --env nav --batch 1024 4096 16384 32768 --steps 50 \\
         [--brax-ant] [--json results.json]
-    python benchmarks/env_throughput.py --env quadruped --batch 4096 --variant contacts=full \
+    python benchmarks/env_throughput.py --env quadruped --batch 4096 --variant contacts=full \\
         --variant contacts=feet --variant contacts=feet,solver_iterations=1,ls_iterations=5
 
 Works for any env of `gacl_jax.envs.make` that exposes `sys`, `mj_model`, `n_substeps` and

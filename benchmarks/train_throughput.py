@@ -1,7 +1,7 @@
 """Whole-loop throughput: env steps per second of GACL (student + antagonist rollouts, teacher,
 all three updates) and of Base RL, against the number of parallel envs.
 
-    python benchmarks/train_throughput.py --env nav --methods gacl base --envs 128 1024 4096 \
+    python benchmarks/train_throughput.py --env nav --methods gacl base --envs 128 1024 4096 \\
         --outer-steps 5 --json out.json
     python benchmarks/train_throughput.py --env nav --methods base --envs 128 --devices 1 --compare-plain
 
