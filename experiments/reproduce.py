@@ -39,6 +39,7 @@ LABELS = {"gacl": "GACL", "base": "Base RL", "manual": "Manual curriculum", "clu
 METRICS = {"nav": ("success", "progress", "steps_success", "return", "speed"),
            "quadruped": ("success", "distance", "footstep_efficiency", "return")}
 SNAPSHOT_FRACTIONS = (0.25, 0.5, 0.75, 1.0)
+EVALUATION_FILE = "evaluation.json"
 
 
 def parse_args(argv=None):
@@ -58,29 +59,61 @@ def parse_args(argv=None):
 
 
 def train_and_evaluate(env: str, method: str, args, out: pathlib.Path) -> dict:
-    """Train one method into out/<env>/<method> (an existing folder is an error unless
-    --overwrite replaces it) and evaluate it; returns {'cfg', 'evaluation', 'metrics', ...}."""
+    """Train one method into out/<env>/<method> and evaluate it; returns {'cfg', 'evaluation',
+    'metrics', 'folder'}. A folder that already holds this exact run, finished and evaluated on
+    the same number of tasks, is reused (so a reproduce that stopped goes on where it was); any
+    other existing folder is an error unless --overwrite replaces it."""
     import gacl_jax as gj
     from gacl_jax import experiment
 
     overrides = dict(item.split("=", 1) for item in args.set)
     cfg = gj.Config.preset(env, args.preset, method=method, **overrides)
     folder = out / env / method
+    num_tasks = args.eval_tasks or (32 if args.preset == "tiny" else 1000)
     if folder.exists():
         if not args.overwrite:
-            raise SystemExit(f"{folder} exists: pass --overwrite to replace it, or another --out")
+            done = finished_run(folder, cfg, args.seeds, num_tasks)
+            if done is None:
+                raise SystemExit(f"{folder} holds another or an unfinished run: pass --overwrite to replace it, "
+                                 "or another --out")
+            print(f"== {env} / {method}: reusing the finished run in {folder}", flush=True)
+            return done
         shutil.rmtree(folder)
     print(f"== {env} / {method}: {cfg.num_envs} envs x {cfg.rollout_steps} steps x {cfg.num_outer_steps} "
           f"outer steps, {args.seeds} seed(s)", flush=True)
     result = experiment.run(cfg, folder, seeds=args.seeds, chunk=max(1, cfg.num_outer_steps // 4),
                             checkpoint_every=4)
-    num_tasks = args.eval_tasks or (32 if args.preset == "tiny" else 1000)
     report = gj.evaluate(cfg, result["state"], jax.random.PRNGKey(1), num_tasks=num_tasks)
-    (folder / "evaluation.json").write_text(json.dumps(
+    (folder / EVALUATION_FILE).write_text(json.dumps(
         {k: v for k, v in report.items() if k != "per_seed"}
         | {"per_seed": {k: v.tolist() for k, v in report["per_seed"].items()}}, indent=2))
     return {"cfg": cfg, "evaluation": report, "metrics": experiment.read_metrics(folder / experiment.METRICS_FILE),
-            "state": result["state"], "folder": folder}
+            "folder": folder}
+
+
+def finished_run(folder: pathlib.Path, cfg, seeds: int, num_tasks: int) -> dict | None:
+    """The result of `train_and_evaluate` read back from `folder` if it holds a finished run of
+    `cfg` with `seeds` seeds evaluated on `num_tasks` tasks; else None."""
+    import gacl_jax as gj
+    from gacl_jax import experiment
+
+    try:
+        record = experiment.load_run_config(folder)
+        report = json.loads((folder / EVALUATION_FILE).read_text())
+        metrics = experiment.read_metrics(folder / experiment.METRICS_FILE)
+    except (OSError, ValueError):  # missing or unreadable: not a finished run
+        return None
+    try:  # fields added since the run was made take their defaults
+        same_config = gj.Config.from_dict(record["config"]) == cfg
+    except (KeyError, TypeError, ValueError):
+        return None
+    same = (same_config and record.get("seeds") == seeds
+            and report.get("num_tasks") == num_tasks and metrics["step"].size > 0
+            and metrics["step"].max() == cfg.num_outer_steps)
+    if not same:
+        return None
+    report["per_seed"] = {k: np.asarray(v) for k, v in report["per_seed"].items()}
+    return {"cfg": cfg, "evaluation": report, "metrics": metrics, "folder": folder}
 
 
 def final_steps(metrics: dict) -> tuple[float, float]:
@@ -122,7 +155,8 @@ def write_tables(out: pathlib.Path, runs: dict[str, dict]) -> None:
                          **{f"{k}_std": r["std"][k] for k in METRICS[env]}})
     (out / "results.md").write_text("\n".join(md))
     with open(out / "results.csv", "w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
+        # the envs have different metrics: every column of any row, blank where a row has none
+        writer = csv.DictWriter(f, fieldnames=list(dict.fromkeys(k for row in rows for k in row)), restval="")
         writer.writeheader()
         writer.writerows(rows)
 

@@ -3,6 +3,7 @@ experiments/reproduce.py and the navigation controllers, at the tiny preset on t
 
 One tiny Base RL run folder is trained once per module and shared (Base RL compiles fastest);
 GACL's pipeline is covered by test_train.py and by the slow full reproduce test."""
+import csv
 import json
 
 import jax
@@ -157,3 +158,40 @@ def test_reproduce_tiny_writes_tables_figures_video(base_run, tmp_path):
         assert gif.n_frames > 1
     with Image.open(out / "difficulty.png") as png:
         assert png.size[0] > 100
+
+    # the same command again reuses the finished run (no training: metrics.csv untouched); another
+    # config in the same folder is refused
+    metrics_file = out / "nav" / "base" / experiment.METRICS_FILE
+    before = metrics_file.stat().st_mtime_ns
+    args = ["--preset", "tiny", "--envs", "nav", "--methods", "base", "--eval-tasks", "4", "--video-steps", "2",
+            "--out", str(out)]
+    scripts.load("reproduce").main(args + ["--set", f"num_outer_steps={OUTER_STEPS}"])
+    assert metrics_file.stat().st_mtime_ns == before
+    with pytest.raises(SystemExit, match="another or an unfinished run"):
+        scripts.load("reproduce").main(args + ["--set", f"num_outer_steps={OUTER_STEPS + 1}"])
+
+
+def test_reproduce_tables_cover_both_envs(tmp_path):
+    """results.csv holds every env's metric columns (blank where an env has none) and one row per
+    (env, method); results.md one section per env."""
+    reproduce = scripts.load("reproduce")
+
+    def run(metrics, success):
+        per_seed = {k: np.full(2, success if k == "success" else 0.5) for k in metrics}
+        evaluation = {"mean": {k: float(v.mean()) for k, v in per_seed.items()},
+                      "std": {k: 0.0 for k in per_seed}, "per_seed": per_seed, "num_tasks": 8}
+        steps = {"step": np.array([1.0, 1.0]), "env_steps_student": np.array([64.0, 64.0]),
+                 "env_steps_total": np.array([128.0, 128.0])}
+        return {"evaluation": evaluation, "metrics": steps}
+
+    runs = {env: {"base": run(reproduce.METRICS[env], 0.25), "gacl": run(reproduce.METRICS[env], 0.75)}
+            for env in ("nav", "quadruped")}
+    reproduce.write_tables(tmp_path, runs)
+    with open(tmp_path / "results.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert [(r["env"], r["method"]) for r in rows] == [("nav", "base"), ("nav", "gacl"), ("quadruped", "base"),
+                                                         ("quadruped", "gacl")]
+    assert rows[0]["speed_mean"] == "0.5" and rows[0]["distance_mean"] == ""
+    assert rows[3]["distance_mean"] == "0.5" and rows[3]["speed_mean"] == "" and rows[3]["success_mean"] == "0.75"
+    text = (tmp_path / "results.md").read_text()
+    assert "## nav: 8 held-out tasks, 2 seed(s)" in text and "## quadruped: 8 held-out tasks" in text
