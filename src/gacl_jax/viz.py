@@ -26,11 +26,14 @@ def smooth(y: np.ndarray, window: int) -> np.ndarray:
 
 def curve_panel(ax, curves: Mapping[str, tuple[np.ndarray, np.ndarray]], ylabel: str, window: int = 1) -> None:
     """One line per name: curves[name] = (x [n], y [seeds, n] or [n]); a band of +-1 std over seeds."""
-    for name, (x, y) in curves.items():
+    colours = plt.get_cmap("tab10").colors
+    for i, (name, (x, y)) in enumerate(curves.items()):
         y = np.atleast_2d(np.asarray(y, float))
         ys = np.stack([smooth(row, window) for row in y])
         mean = np.nanmean(ys, 0)
-        (line,) = ax.plot(x, mean, label=name)
+        # ten colours, then the same colours dashed, dotted, ...: every curve of a dozen methods differs
+        style = ("-", "--", ":", "-.")[(i // len(colours)) % 4]
+        (line,) = ax.plot(x, mean, label=name, color=colours[i % len(colours)], linestyle=style)
         if ys.shape[0] > 1:
             std = np.nanstd(ys, 0)
             ax.fill_between(x, mean - std, mean + std, color=line.get_color(), alpha=0.2)
@@ -41,12 +44,13 @@ def curve_panel(ax, curves: Mapping[str, tuple[np.ndarray, np.ndarray]], ylabel:
 def curves_figure(panels: Mapping[str, Mapping[str, tuple[np.ndarray, np.ndarray]]], ylabel: str, path,
                   xlabel: str = "student env steps", window: int = 1) -> pathlib.Path:
     """One panel per key of `panels` (e.g. per env), each a `curve_panel`; saved to `path`."""
-    fig, axes = plt.subplots(1, len(panels), figsize=(5.5 * len(panels), 4), squeeze=False)
+    rows = max((len(curves) + 1) // 2 for curves in panels.values())  # legend rows below each panel
+    fig, axes = plt.subplots(1, len(panels), figsize=(5.5 * len(panels), 4 + 0.2 * rows), squeeze=False)
     for ax, (title, curves) in zip(axes[0], panels.items()):
         curve_panel(ax, curves, ylabel, window)
         ax.set_title(title)
         ax.set_xlabel(xlabel)
-        ax.legend(fontsize=8)
+        ax.legend(fontsize=8, ncol=2, loc="upper center", bbox_to_anchor=(0.5, -0.14), frameon=False)
     fig.tight_layout()
     path = pathlib.Path(path)
     fig.savefig(path, dpi=120)
