@@ -16,6 +16,8 @@ Writes into --out:
                          given where gacl is not among --methods)
   rollout_<env>.gif      that method's student on the first held-out task, rendered with MuJoCo
                          (offscreen: MUJOCO_GL=egl on a GPU, osmesa with libosmesa6 on a CPU)
+The same command again after a stop reuses each finished run (same config, seeds and number of
+evaluation tasks) and trains the rest.
 """
 from __future__ import annotations
 
@@ -54,7 +56,9 @@ def parse_args(argv=None):
     p.add_argument("--video-steps", type=int, default=120, help="most frames of each rollout video")
     p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE", help="override for every run")
     p.add_argument("--out", default="results")
-    p.add_argument("--overwrite", action="store_true", help="replace run folders already under --out")
+    p.add_argument("--overwrite", action="store_true",
+                   help="retrain every method; without it a run folder already under --out that holds the "
+                        "same finished run is reused and any other is an error")
     return p.parse_args(argv)
 
 
