@@ -5,11 +5,13 @@ physics of the same model (vmapped `mjx.step` x n_substeps, random ctrl, per-env
         [--brax-ant] [--json results.json]
     python benchmarks/env_throughput.py --env quadruped --batch 4096 --variant contacts=full \\
         --variant contacts=feet --variant contacts=feet,solver_iterations=1,ls_iterations=5
+    python benchmarks/env_throughput.py --env nav --batch 4096 --variant substeps=5 --variant substeps=4
 
 Works for any env of `gacl_jax.envs.make` that exposes `sys`, `mj_model`, `n_substeps` and
-`model_for_task(task)` (nav and quadruped). The per-env physics models batch only the model
-leaves that `model_for_task` changes (the heightfields). `--brax-ant` also times brax's MJX `ant`
-on a flat floor, the reference cost of a 3D legged model. Timings exclude compilation (reported
+`model_for_task(task)` (nav and quadruped). `--variant FIELD=V,...` times the env with those
+overrides of its config, one row per variant, in one process. The per-env physics models batch
+only the model leaves that `model_for_task` changes (the heightfields). `--brax-ant` also times
+brax's MJX `ant` on a flat floor, the reference cost of a 3D legged model. Timings exclude compilation (reported
 apart); nothing here needs a GPU, but the numbers only mean something on one.
 """
 from __future__ import annotations
@@ -28,7 +30,7 @@ import numpy as np
 from mujoco import mjx
 
 import gacl_jax as gj
-from gacl_jax.envs.navigation import NavEnv
+from gacl_jax.envs.navigation import NavEnv, NavEnvConfig
 from gacl_jax.envs.quadruped import QuadrupedEnvConfig
 
 
@@ -115,25 +117,35 @@ def sample_tasks(env, key, n: int):
                             path=-jnp.ones((n, barn.MAX_PATH, 2), jnp.int32), path_length=jnp.zeros(n, jnp.int32))
 
 
-def parse_variant(text: str) -> dict:
-    """'contacts=feet,solver_iterations=1' -> QuadrupedEnvConfig overrides (ints where they parse)."""
-    fields = {f.name for f in dataclasses.fields(QuadrupedEnvConfig)}
+ENV_CONFIGS = {"nav": NavEnvConfig, "quadruped": QuadrupedEnvConfig}
+
+
+def parse_variant(text: str, config_class) -> dict:
+    """'contacts=feet,solver_iterations=1' -> overrides of the env config `config_class` (numbers
+    where they parse); argparse.ArgumentTypeError naming the bad field or value."""
+    fields = {f.name for f in dataclasses.fields(config_class)}
     out = {}
     for item in text.split(","):
         name, sep, value = item.partition("=")
         if not sep or name not in fields:
-            raise argparse.ArgumentTypeError(f"--variant: expected FIELD=VALUE of QuadrupedEnvConfig, got {item!r}")
-        out[name] = int(value) if value.lstrip("-").isdigit() else value
+            raise argparse.ArgumentTypeError(f"--variant: expected FIELD=VALUE of {config_class.__name__}, got {item!r}")
+        for number in (int, float):
+            try:
+                value = number(value)
+                break
+            except ValueError:
+                pass
+        out[name] = value
     try:
-        QuadrupedEnvConfig(**out)
+        config_class(**out)
     except ValueError as e:  # ConfigError: names the field and the bad value
         raise argparse.ArgumentTypeError(str(e)) from e
     return out
 
 
 def bench_env(name: str, batch: int, steps: int, seed: int = 0, variant: dict | None = None) -> dict:
-    """variant: QuadrupedEnvConfig overrides (quadruped only); None for the env's defaults."""
-    config = None if variant is None else QuadrupedEnvConfig(**variant)
+    """variant: overrides of the env's config (ENV_CONFIGS); None for its defaults."""
+    config = None if variant is None else ENV_CONFIGS[name](**variant)
     env = gj.envs.make(name, config)
     key_tasks, key_reset, key_run = jax.random.split(jax.random.key(seed), 3)
     tasks = sample_tasks(env, key_tasks, batch)
@@ -185,13 +197,16 @@ def main(argv=None) -> list[dict]:
     parser.add_argument("--batch", type=int, nargs="+", default=[1024])
     parser.add_argument("--steps", type=int, default=50, help="env steps per timed call")
     parser.add_argument("--brax-ant", action="store_true", help="also time brax's MJX ant (flat floor)")
-    parser.add_argument("--variant", type=parse_variant, action="append",
-                        help="quadruped: time the env with these QuadrupedEnvConfig overrides, e.g. "
+    parser.add_argument("--variant", action="append",
+                        help="time the env with these overrides of its config (NavEnvConfig, "
+                             "QuadrupedEnvConfig), e.g. substeps=3 or "
                              "contacts=feet,solver_iterations=1 (repeatable; default: the env's defaults)")
     parser.add_argument("--json", type=pathlib.Path, help="write the results here")
     args = parser.parse_args(argv)
-    if args.variant and args.env != "quadruped":
-        parser.error("--variant applies to --env quadruped")
+    try:
+        variants = [parse_variant(text, ENV_CONFIGS[args.env]) for text in args.variant or []]
+    except argparse.ArgumentTypeError as e:
+        parser.error(str(e))
 
     results = []
     print(f"# {jax.devices()[0].device_kind} ({jax.default_backend()}), jax {jax.__version__}, "
@@ -199,7 +214,7 @@ def main(argv=None) -> list[dict]:
     print(f"{'env':<10} {'batch':>6} {'substeps':>8} {'compile s':>9} {'env steps/s':>12} "
           f"{'phys compile s':>14} {'physics steps/s':>15} {'substeps/s':>12}")
     for batch in args.batch:
-        rows = [bench_env(args.env, batch, args.steps, variant=x) for x in args.variant or [None]]
+        rows = [bench_env(args.env, batch, args.steps, variant=x) for x in variants or [None]]
         if args.brax_ant:
             rows.append(bench_brax_ant(batch, args.steps))
         for r in rows:

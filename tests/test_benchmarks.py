@@ -1,5 +1,6 @@
 """benchmarks/ scripts run end to end at tiny sizes (their numbers are not checked: speed is
 never asserted), called in-process through their `main(argv)`."""
+import argparse
 import json
 
 import pytest
@@ -38,6 +39,18 @@ def test_ppo_vs_brax_runs_both_trainers_on_the_same_batch(tmp_path):
     assert steps[0] == steps[1] and len(steps[0]) == 3 and steps[0][0] == 0
     for side in ("ours", "brax"):
         assert result[side]["sps"] > 0 and result[side]["time_to_target_s"] is not None
+
+
+def test_env_throughput_variants_parse_against_the_env_config():
+    bench = scripts.load("env_throughput", "benchmarks")
+    assert bench.parse_variant("substeps=4", bench.NavEnvConfig) == {"substeps": 4}
+    assert bench.parse_variant("contacts=feet,kp=30.5", bench.QuadrupedEnvConfig) == {"contacts": "feet", "kp": 30.5}
+    for text, cls, match in (("contacts=feet", bench.NavEnvConfig, "NavEnvConfig"),
+                             ("substeps=2", bench.NavEnvConfig, "nav.substeps"),
+                             ("ls_iterations=1.5", bench.QuadrupedEnvConfig, "quadruped.ls_iterations"),
+                             ("kp", bench.QuadrupedEnvConfig, "FIELD=VALUE")):
+        with pytest.raises(argparse.ArgumentTypeError, match=match):
+            bench.parse_variant(text, cls)
 
 
 @pytest.mark.slow
