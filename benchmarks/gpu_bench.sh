@@ -3,7 +3,7 @@
 # (the device tool's calls are often refused or taken back: short calls lose less). Run from the
 # repo root with the wheels in .whl (see benchmarks/RESULTS.md); results land in $OUT (or
 # ./bench_out). Limits are from H100/H200 compile times (GACL at 1024 envs: ~60 s per program).
-#   benchmarks/gpu_bench.sh sharded_n1 quad_variants      # about 5 minutes
+#   benchmarks/gpu_bench.sh sharded_n1 nav_variants       # about 5 minutes
 #   benchmarks/gpu_bench.sh                               # every stage, about 14 minutes
 # ppo_vs_brax.py (about 5 minutes at --outer-steps 100) is its own call.
 set -u
@@ -13,14 +13,16 @@ run_stage() {
     env_nav) stage env_nav 150 python3 benchmarks/env_throughput.py --env nav --batch 1024 4096 16384 32768 --steps 20 --json "$OUT/env_nav.json" ;;
     quad_variants) stage quad_variants 170 python3 benchmarks/env_throughput.py --env quadruped --batch 4096 --steps 20 \
         --variant contacts=full --variant contacts=feet --variant contacts=feet,solver_iterations=1,ls_iterations=5 --json "$OUT/quad_variants.json" ;;
+    nav_variants) stage nav_variants 150 python3 benchmarks/env_throughput.py --env nav --batch 4096 16384 --steps 20 \
+        --variant collision=mjx --variant collision=scene --json "$OUT/nav_variants.json" ;;
     env_quad) stage env_quad 150 python3 benchmarks/env_throughput.py --env quadruped --batch 1024 4096 16384 --steps 20 --brax-ant --json "$OUT/env_quad.json" ;;
     sharded_n1) stage sharded_n1 170 python3 benchmarks/train_throughput.py --env nav --methods gacl --envs 1024 --outer-steps 1 --repeats 3 --devices 1 --compare-plain --json "$OUT/sharded_n1.json" ;;
     train_nav) stage train_nav 330 python3 benchmarks/train_throughput.py --env nav --methods base gacl --envs 128 1024 4096 --outer-steps 1 --repeats 2 --json "$OUT/train_nav.json" ;;
     cost_nav) stage cost_nav 150 python3 benchmarks/cost_split.py --env nav --envs 1024 --repeats 2 --json "$OUT/cost_nav.json" ;;
-    *) echo "unknown stage $1 (env_nav quad_variants env_quad sharded_n1 train_nav cost_nav)"; return 2 ;;
+    *) echo "unknown stage $1 (env_nav nav_variants quad_variants env_quad sharded_n1 train_nav cost_nav)"; return 2 ;;
   esac
 }
-for name in "${@:-env_nav quad_variants env_quad sharded_n1 train_nav cost_nav}"; do
+for name in "${@:-env_nav nav_variants quad_variants env_quad sharded_n1 train_nav cost_nav}"; do
   for s in $name; do run_stage "$s"; done
 done
 echo done

@@ -11,6 +11,7 @@ import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
+from mujoco import mjx
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
@@ -216,6 +217,76 @@ def test_driving_at_full_speed_into_one_obstacle_always_collides(nav, offsets, g
         assert capsule_clearance(obstacle, before) > -1e-3
 
 
+def _real_task(barn_real, m):
+    n = int(barn_real["path_lengths"][m])
+    return make_task(barn_real["grids"][m], barn_real["paths"][m][:n])
+
+
+def test_scene_clearance_matches_numpy_and_mjx_contacts(nav, barn_real):
+    """collision="scene"'s test at random poses near the obstacles of real maps: `lidar.clearance`
+    equals the float64 NumPy reference, and `chassis_clearance` (which adds a capsule wholly
+    inside an obstacle) has the sign of MJX's capsule-heightfield contact wherever it is more
+    than 1 mm from zero."""
+    env, _, _ = nav
+    rng = np.random.default_rng(0)
+    contact_dist = jax.jit(jax.vmap(lambda model, qpos: jnp.min(navigation._contact(
+        mjx.fwd_position(model, env._data_template.replace(qpos=qpos))).dist), in_axes=(None, 0)))
+    def capsule_axis(pose):
+        heading = jnp.stack([jnp.cos(pose[2]), jnp.sin(pose[2])]) * HALF_LENGTH
+        return pose[:2] - heading, pose[:2] + heading
+
+    clearance = jax.jit(jax.vmap(lambda scene, pose: lidar.clearance(scene, *capsule_axis(pose), RADIUS),
+                                 in_axes=(None, 0)))
+    signed = jax.jit(jax.vmap(env.chassis_clearance, in_axes=(None, None, 0)))
+    signs = []
+    for m in rng.choice(len(barn_real["grids"]), 3, replace=False):
+        task = _real_task(barn_real, m)
+        scene = env.scene(task.grid)
+        ends = np.asarray(scene.endpoints())[np.asarray(scene.valid)]
+        picked = ends[rng.integers(len(ends), size=64)]
+        centres = (picked[:, :2] + picked[:, 2:]) / 2 + rng.uniform(-0.5, 0.5, (64, 2))
+        poses = np.concatenate([centres, rng.uniform(-np.pi, np.pi, (64, 1))], axis=1).astype(np.float32)
+        ours = np.asarray(clearance(scene, jnp.asarray(poses)))
+        reference = np.array([capsule_clearance(ends, p) for p in poses.astype(np.float64)])
+        np.testing.assert_allclose(ours, reference, atol=1e-5)
+        mjx_dist = np.asarray(contact_dist(env.model_for_task(task), jnp.asarray(poses)))
+        env_test = np.asarray(signed(task.grid, scene, jnp.asarray(poses)))
+        assert np.all(env_test[ours < 0] < 0)  # touching a segment is a contact, inside or out
+        clear = np.abs(env_test) > 1e-3
+        np.testing.assert_array_equal((env_test < 0)[clear], (mjx_dist < 0)[clear])
+        signs.extend(env_test[clear] < 0)
+    assert 0.1 < np.mean(signs) < 0.9, "the sample holds both contacts and clear poses"
+
+
+def test_scene_collision_env_steps_like_the_mjx_env(nav, barn_real):
+    """collision="scene": no MJX contacts at all, and the same episodes (poses, collisions,
+    rewards, auto-resets) as the default env under the same random actions on real maps."""
+    env, reset, step = nav
+    scene_env = navigation.NavEnv(navigation.NavEnvConfig(collision="scene"))
+    assert navigation._contact(scene_env._data_template).dist.shape[0] == 0
+    tasks = stack([_real_task(barn_real, m) for m in range(B)])
+    keys = jax.random.split(jax.random.key(3), B)
+    actions = jax.random.uniform(jax.random.key(4), (30, B, 2), minval=-0.5, maxval=1.0)
+    runs = []
+    for e, (e_reset, e_step) in ((env, (reset, step)),
+                                 (scene_env, (jax.jit(jax.vmap(scene_env.reset)), jax.jit(jax.vmap(scene_env.step))))):
+        state, trace = e_reset(keys, tasks), []
+        for a in actions:
+            state = e_step(state, a)
+            trace.append((np.asarray(state.data.qpos), np.asarray(state.done), np.asarray(state.metrics["collision"]),
+                          np.asarray(state.reward)))
+        runs.append(trace)
+    for (q0, d0, c0, r0), (q1, d1, c1, r1) in zip(*runs):
+        np.testing.assert_array_equal(d0, d1)
+        np.testing.assert_array_equal(c0 * d0, c1 * d1)
+        np.testing.assert_allclose(q0, q1, atol=1e-5)
+        # a collision step's progress differs by MJX's contact push in its last substep
+        hit = (c0 * d0) > 0
+        np.testing.assert_allclose(r0[~hit], r1[~hit], atol=1e-5)
+        np.testing.assert_allclose(r0[hit], r1[hit], atol=0.05)
+    assert sum(float((c * d).sum()) for _, d, c, _ in runs[0]) >= 1, "some episode collides"
+
+
 def test_truncation_next_task_and_overflow(nav, barn_real):
     """The time limit truncates (not terminates); the auto-reset starts `next_task`; a map that
     needs more LiDAR segments than the budget reports overflow."""
@@ -314,7 +385,7 @@ def test_reset_rejects_malformed_tasks(nav, change, message):
 @pytest.mark.parametrize("field, value", [("episode_length", 0), ("lidar_range", 0.0), ("lidar_range", 31.0),
                                           ("lidar_range", float("nan")), ("substeps", 2), ("v_min", 0.5),
                                           ("hfield_upsample", 0), ("lidar_segments", -1), ("frame_stack", 0),
-                                          ("time_penalty", -0.1)])
+                                          ("time_penalty", -0.1), ("collision", "analytic")])
 def test_config_validation_names_the_field(field, value):
     with pytest.raises(gj.ConfigError, match=f"nav.{field}"):
         navigation.NavEnvConfig(**{field: value})

@@ -153,6 +153,33 @@ def union(*scenes: Scene) -> Scene:
     return Scene(**rows, dropped=sum(s.dropped for s in scenes))
 
 
+def clearance(scene: Scene, p0: jax.Array, p1: jax.Array, radius: float) -> jax.Array:
+    """float32 []: distance from the segment p0-p1 (float32 [2] each) to the nearest valid segment
+    of `scene`, minus `radius`: negative when a capsule of that axis and radius overlaps the
+    scene's geometry (zero distance where the segments cross). Jittable; padding rows are skipped."""
+    ends = scene.endpoints()
+    q0, q1 = ends[:, :2], ends[:, 2:]  # [N, 2]
+    p0, p1 = jnp.asarray(p0, jnp.float32), jnp.asarray(p1, jnp.float32)
+
+    def cross(a, b):
+        return a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
+
+    def point_to_segment(p, a, b):
+        ab = b - a
+        t = jnp.clip(jnp.sum((p - a) * ab, -1) / jnp.maximum(jnp.sum(ab * ab, -1), 1e-12), 0.0, 1.0)
+        return jnp.linalg.norm(a + t[..., None] * ab - p, axis=-1)
+
+    d1, d2, r = p1 - p0, q1 - q0, q0 - p0
+    denom = cross(d1, d2)
+    safe = jnp.where(denom != 0, denom, 1.0)
+    t, u = cross(r, d2) / safe, cross(r, d1) / safe
+    crossing = (denom != 0) & (t >= 0) & (t <= 1) & (u >= 0) & (u <= 1)
+    nearest = jnp.minimum(jnp.minimum(point_to_segment(p0, q0, q1), point_to_segment(p1, q0, q1)),
+                          jnp.minimum(point_to_segment(q0, p0, p1), point_to_segment(q1, p0, p1)))
+    distance = jnp.where(scene.valid, jnp.where(crossing, 0.0, nearest), jnp.inf)
+    return (jnp.min(distance) - radius).astype(jnp.float32)
+
+
 def scan(scene: Scene, pose: jax.Array, max_range: float = DEFAULT_RANGE) -> jax.Array:
     """Ranges of the 720 beams from `pose` (float32 [3]: x, y, yaw), clipped at `max_range`.
 

@@ -27,6 +27,11 @@ targets (v cos yaw, v sin yaw, omega). One env step is `control_dt` = 0.2 s of `
 (kinematics and collision), so every substep's end pose is checked for contact and the step's
 data is consistent with its final pose. At 2 m/s the robot moves 8 cm per substep, far less than
 the 0.15 m + 0.42 m it takes to pass an obstacle, so collisions cannot tunnel.
+`collision="scene"` replaces MuJoCo's contact test by the chassis capsule's distance to the
+half-height level set that the LiDAR scans (the cached scene; `lidar.clearance`), with MJX then
+computing no contacts at all. An episode ends at its first contact, so no contact force is ever
+used, and with the field's steep sides the two tests agree to within about 0.5 mm (the capsule's
+widest section is at the level set's height; tested against MJX on real maps).
 
 Actions are in [-1, 1]^2 (clipped): v = v_min + (a0 + 1) / 2 * (v_max - v_min) (default [-1, 2]
 m/s, so a0 = 0 is 0.5 m/s) and omega = a1 * omega_max (default 3.14 rad/s). A NaN entry is
@@ -79,6 +84,7 @@ SCAN_HEIGHT = 0.2  # metres: robot body, chassis capsule and LiDAR plane
 HFIELD_HEIGHT = 1.0  # metres from low to high vertices
 HFIELD_BASE = 0.1  # MuJoCo's base depth below the low vertices
 POSITION_SCALE = 0.1  # observation scale of metres
+COLLISION_CHECKS = ("mjx", "scene")
 ACTUATOR_TIME_CONSTANT = 0.05  # seconds: mass / kv of the velocity actuators (nav_jackal.xml)
 FRAME_SIZE = lidar.NUM_BEAMS + 9
 
@@ -91,6 +97,7 @@ class NavEnvConfig:
     lidar_range: float = 5.0
     control_dt: float = 0.2  # seconds per env step
     substeps: int = 5  # physics substeps per env step
+    collision: str = "mjx"  # "mjx" (MuJoCo's capsule-heightfield contacts) or "scene" (see NavEnv)
     hfield_upsample: int = 2  # heightfield vertices per map cell and axis
     lidar_segments: int = 768  # budget of level-set segments of the field (real maps: 77-435)
     frame_stack: int = 1
@@ -109,6 +116,7 @@ class NavEnvConfig:
                   f"must be in (0, 30] m, got {self.lidar_range!r}")
         v.positive("nav.control_dt", self.control_dt)
         v.positive("nav.substeps", self.substeps, integer=True)
+        v.one_of("nav.collision", self.collision, COLLISION_CHECKS)
         v.require(self.control_dt / self.substeps <= ACTUATOR_TIME_CONSTANT + 1e-9, "nav.substeps",
                   f"control_dt / substeps must be <= {ACTUATOR_TIME_CONSTANT} s (explicit Euler with the "
                   f"velocity actuators), got {self.control_dt / self.substeps:.3g} s")
@@ -181,6 +189,10 @@ class NavEnv:
         v.require(isinstance(config, NavEnvConfig), "nav", f"must be a NavEnvConfig, got {type(config).__name__}")
         self.layout = layout = _Layout.build(config.hfield_upsample)
         self.mj_model = _build_model(layout, config.control_dt / config.substeps)
+        chassis = mujoco.mj_name2id(self.mj_model, mujoco.mjtObj.mjOBJ_GEOM, "chassis_collision")
+        self._chassis_radius, self._chassis_half_length = (float(x) for x in self.mj_model.geom_size[chassis, :2])
+        if config.collision == "scene":  # MJX computes no contacts at all; `step` checks the capsule itself
+            self.mj_model.geom_contype[chassis] = 0
         # this process's first device, not jax.devices()[0]: under jax.distributed that one
         # belongs to host 0, and closing over it fails on every other host
         self.sys = mjx.put_model(self.mj_model, device=jax.local_devices()[0])
@@ -211,6 +223,20 @@ class NavEnv:
     def hfield_data(self, grid: jax.Array) -> jax.Array:
         """float32 [nrow * ncol]: `hfield_data` of the map, MuJoCo's layout (row-major, rows along y)."""
         return self.hfield_high(grid).astype(jnp.float32).ravel()
+
+    def chassis_clearance(self, grid: jax.Array, scene: lidar.Scene, pose: jax.Array) -> jax.Array:
+        """float32 []: signed distance (m) of the chassis capsule at `pose` (x, y, yaw) from the
+        obstacles of the map `grid` (its level set `scene`), negative when it overlaps one:
+        `collision="scene"`'s contact test. A capsule clear of every segment counts as inside when
+        the heightfield vertex nearest its centre is high (it is then at least a radius from
+        the boundary, where the nearest vertex, 0.053 m away at most, lies on its side)."""
+        heading = jnp.stack([jnp.cos(pose[2]), jnp.sin(pose[2])]) * self._chassis_half_length
+        outside = lidar.clearance(scene, pose[:2] - heading, pose[:2] + heading, self._chassis_radius)
+        x0, y0 = self.layout.origin
+        col = jnp.clip(jnp.round((pose[0] - x0) / self.layout.spacing).astype(jnp.int32), 0, self.layout.ncol - 1)
+        row = jnp.clip(jnp.round((pose[1] - y0) / self.layout.spacing).astype(jnp.int32), 0, self.layout.nrow - 1)
+        inside = self.hfield_high(grid)[row, col]
+        return jnp.where(inside, -outside - 2 * self._chassis_radius, outside)
 
     def model_for_task(self, task: barn.NavTask) -> mjx.Model:
         """The MJX model with this task's map in its heightfield. Jittable, vmappable."""
@@ -253,7 +279,9 @@ class NavEnv:
             yaw = data.qpos[2]
             data = data.replace(ctrl=jnp.stack([v_cmd * jnp.cos(yaw), v_cmd * jnp.sin(yaw), omega]))
             data = _advance(model, data)
-            return data, jnp.min(_contact(data).dist)
+            if cfg.collision == "mjx":
+                return data, jnp.min(_contact(data).dist)
+            return data, self.chassis_clearance(task.grid, state.info["scene"], data.qpos)
 
         data, min_dist = jax.lax.scan(substep, state.data, None, length=cfg.substeps)
         pose = data.qpos
