@@ -264,9 +264,13 @@ def test_scene_collision_env_steps_like_the_mjx_env(nav, barn_real):
     env, reset, step = nav
     scene_env = navigation.NavEnv(navigation.NavEnvConfig(collision="scene"))
     assert navigation._contact(scene_env._data_template).dist.shape[0] == 0
-    tasks = stack([_real_task(barn_real, m) for m in range(B)])
+    # env 0 backs into the corridor's closing wall, env 1 turns into the side wall of the open
+    # world; the others drive at random through real maps
+    tasks = stack([make_task(walls_only(), straight_path()), make_task(walls_only(), straight_path())]
+                  + [_real_task(barn_real, m) for m in range(B - 2)])
     keys = jax.random.split(jax.random.key(3), B)
     actions = jax.random.uniform(jax.random.key(4), (30, B, 2), minval=-0.5, maxval=1.0)
+    actions = actions.at[:, 0].set(jnp.array([-1.0, 0.0])).at[:, 1].set(jnp.array([0.5, 0.1]))
     runs = []
     for e, (e_reset, e_step) in ((env, (reset, step)),
                                  (scene_env, (jax.jit(jax.vmap(scene_env.reset)), jax.jit(jax.vmap(scene_env.step))))):
@@ -284,7 +288,8 @@ def test_scene_collision_env_steps_like_the_mjx_env(nav, barn_real):
         hit = (c0 * d0) > 0
         np.testing.assert_allclose(r0[~hit], r1[~hit], atol=1e-5)
         np.testing.assert_allclose(r0[hit], r1[hit], atol=0.05)
-    assert sum(float((c * d).sum()) for _, d, c, _ in runs[0]) >= 1, "some episode collides"
+    collided = np.array([c * d for _, d, c, _ in runs[0]])  # [T, B]
+    assert collided[:, :2].any(axis=0).all() and collided[:, 2:].sum() >= 1, "walls and obstacles are hit"
 
 
 def test_truncation_next_task_and_overflow(nav, barn_real):
