@@ -4,6 +4,7 @@ all three updates) and of Base RL, against the number of parallel envs.
     python benchmarks/train_throughput.py --env nav --methods gacl base --envs 128 1024 4096 \\
         --outer-steps 5 --json out.json
     python benchmarks/train_throughput.py --env nav --methods base --envs 128 --devices 1 --compare-plain
+    python benchmarks/train_throughput.py --env nav --envs 4096 --set nav.collision=scene
 
 `--devices N` times the sharded program (`Config.num_devices` = N: the envs split over N
 devices); `--compare-plain` also times the plain one-device program (num_devices None) in the
@@ -27,12 +28,14 @@ import jax
 
 
 def measure(env: str, method: str, num_envs: int, rollout_steps: int, outer_steps: int, repeats: int,
-            seeds: int, reference=None, num_devices: int | None = None) -> dict:
+            seeds: int, reference=None, num_devices: int | None = None, overrides: dict | None = None) -> dict:
+    """overrides: dotted config fields (as run.py's --set), e.g. {'nav.collision': 'scene'}."""
     import gacl_jax as gj
     from gacl_jax.experiment import over_seeds
 
     cfg = gj.Config.preset(env, "paper", method=method, num_envs=num_envs, rollout_steps=rollout_steps,
-                           num_outer_steps=outer_steps * (repeats + 1), num_devices=num_devices)
+                           num_outer_steps=outer_steps * (repeats + 1), num_devices=num_devices,
+                           **(overrides or {}))
     t0 = time.perf_counter()
     train = gj.make_train(cfg, reference=reference)
     build_s = time.perf_counter() - t0
@@ -57,6 +60,7 @@ def measure(env: str, method: str, num_envs: int, rollout_steps: int, outer_step
     if "peak_bytes_in_use" in stats:
         peak = stats["peak_bytes_in_use"] / 2**30
     return {"env": env, "method": method, "num_envs": num_envs, "num_devices": num_devices, "seeds": seeds,
+            "overrides": overrides or {},
             "rollout_steps": rollout_steps,
             "outer_steps_per_chunk": outer_steps, "build_s": build_s, "compile_s": compile_s - wall,
             "chunk_s_median": wall, "chunk_s_all": times, "sps_total": agents * student_steps / wall,
@@ -78,8 +82,22 @@ def main(argv=None) -> int:
                    help="shard the envs over this many devices (Config.num_devices; default: the plain program)")
     p.add_argument("--compare-plain", action="store_true",
                    help="with --devices: also time the plain program in the same process, and the ratio")
+    p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                   help="override a config field, dotted (repeatable), as in run.py: --set nav.collision=scene")
     p.add_argument("--json", default=None)
     args = p.parse_args(argv)
+    overrides = {}
+    for item in args.set:
+        field, sep, value = item.partition("=")
+        if not sep:
+            p.error(f"--set expects FIELD=VALUE, got {item!r}")
+        overrides[field] = value
+    import gacl_jax as gj
+
+    try:  # a bad field or value fails here, before any compile
+        gj.Config.preset(args.env, "paper", **overrides)
+    except gj.ConfigError as e:
+        p.error(str(e))
     if args.compare_plain and args.devices is None:
         p.error("--compare-plain needs --devices N (the sharded program to compare with the plain one)")
     variants = [None, args.devices] if args.compare_plain else [args.devices]
@@ -95,7 +113,7 @@ def main(argv=None) -> int:
         for n in args.envs:
             for num_devices in variants:
                 r = measure(args.env, method, n, args.rollout_steps, args.outer_steps, args.repeats, args.seeds,
-                            reference, num_devices)
+                            reference, num_devices, overrides)
                 rows.append(r)
                 peak = f"{r['peak_gib']:.2f}" if r["peak_gib"] is not None else "-"
                 devices = "plain" if num_devices is None else num_devices

@@ -13,6 +13,14 @@ def test_train_throughput_compare_plain_needs_devices():
         scripts.load("train_throughput", "benchmarks").main(["--compare-plain"])
 
 
+@pytest.mark.parametrize("item", ["nav.collision=bogus", "nav.no_such_field=1", "nav.collision"])
+def test_train_throughput_rejects_bad_overrides_before_compiling(item, capsys):
+    with pytest.raises(SystemExit):
+        scripts.load("train_throughput", "benchmarks").main(["--set", item])
+    err = capsys.readouterr().err
+    assert item.split("=")[0] in err or "FIELD=VALUE" in err
+
+
 @pytest.mark.slow
 def test_train_throughput_times_the_one_device_mesh_beside_the_plain_program(tmp_path):
     """--devices 1 --compare-plain: one row of the plain program, one of the sharded one, in
@@ -20,8 +28,9 @@ def test_train_throughput_times_the_one_device_mesh_beside_the_plain_program(tmp
     out = tmp_path / "rows.json"
     scripts.load("train_throughput", "benchmarks").main([
         "--env", "nav", "--methods", "base", "--envs", "4", "--rollout-steps", "4", "--outer-steps", "1",
-        "--repeats", "1", "--devices", "1", "--compare-plain", "--json", str(out)])
+        "--repeats", "1", "--devices", "1", "--compare-plain", "--set", "nav.collision=scene", "--json", str(out)])
     plain, sharded = json.loads(out.read_text())
+    assert plain["overrides"] == sharded["overrides"] == {"nav.collision": "scene"}
     assert (plain["num_devices"], sharded["num_devices"]) == (None, 1)
     assert sharded["vs_plain"] == pytest.approx(sharded["chunk_s_median"] / plain["chunk_s_median"])
     assert sharded["sps_student"] == pytest.approx(4 * 4 / sharded["chunk_s_median"])
