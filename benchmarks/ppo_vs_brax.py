@@ -130,9 +130,13 @@ def main(argv=None) -> dict:
         p.error("--evals must be >= 2 and --outer-steps a multiple of --evals - 1")
 
     import gacl_jax as gj
+    from gacl_jax.config import parse_overrides
     from gacl_jax.evaluate import held_out_tasks
 
-    overrides = dict(item.split("=", 1) for item in args.set)  # strings: Config.override converts them
+    try:
+        overrides = parse_overrides(args.set)
+    except gj.ConfigError as e:
+        p.error(str(e))
     cfg = gj.Config.preset(args.env, args.preset, method="base", num_outer_steps=args.outer_steps, **overrides)
     chunks, per = args.evals - 1, args.outer_steps // (args.evals - 1)
     train = gj.make_train(cfg)

@@ -86,15 +86,11 @@ def main(argv=None) -> int:
                    help="override a config field, dotted (repeatable), as in run.py: --set nav.collision=scene")
     p.add_argument("--json", default=None)
     args = p.parse_args(argv)
-    overrides = {}
-    for item in args.set:
-        field, sep, value = item.partition("=")
-        if not sep:
-            p.error(f"--set expects FIELD=VALUE, got {item!r}")
-        overrides[field] = value
     import gacl_jax as gj
+    from gacl_jax.config import parse_overrides
 
     try:  # a bad field or value fails here, before any compile
+        overrides = parse_overrides(args.set)
         gj.Config.preset(args.env, "paper", **overrides)
     except gj.ConfigError as e:
         p.error(str(e))

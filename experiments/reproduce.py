@@ -69,9 +69,9 @@ def train_and_evaluate(env: str, method: str, args, out: pathlib.Path) -> dict:
     other existing folder is an error unless --overwrite replaces it."""
     import gacl_jax as gj
     from gacl_jax import experiment
+    from gacl_jax.config import parse_overrides
 
-    overrides = dict(item.split("=", 1) for item in args.set)
-    cfg = gj.Config.preset(env, args.preset, method=method, **overrides)
+    cfg = gj.Config.preset(env, args.preset, method=method, **parse_overrides(args.set))
     folder = out / env / method
     num_tasks = args.eval_tasks or (32 if args.preset == "tiny" else 1000)
     if folder.exists():

@@ -59,6 +59,7 @@ def main(argv=None) -> int:
         initialize_distributed()
     import gacl_jax as gj
     from gacl_jax import experiment
+    from gacl_jax.config import parse_overrides
     from gacl_jax.train import make_mesh
 
     if args.resume:
@@ -68,12 +69,10 @@ def main(argv=None) -> int:
         out = pathlib.Path(args.resume)
         cfg = gj.Config.from_dict(experiment.load_run_config(out)["config"])
     else:
-        overrides = {}
-        for item in args.set:
-            if "=" not in item:
-                raise SystemExit(f"--set expects FIELD=VALUE, got {item!r}")
-            k, v = item.split("=", 1)
-            overrides[k.strip()] = v.strip()
+        try:
+            overrides = parse_overrides(args.set)
+        except gj.ConfigError as e:
+            raise SystemExit(str(e))
         if args.method:
             overrides["method"] = args.method
         if args.devices is not None or args.distributed:

@@ -537,3 +537,14 @@ def test_vae_params_of_another_latent_size_are_refused_before_compiling():
     wider = vae.init_params(cfg.override({"vae.hidden": 64}), jax.random.key(0))
     with pytest.raises(gj.ConfigError, match=r"vae\.widths"):
         gj.make_train(cfg, vae_params=wider)
+
+
+def test_command_line_overrides_parse_or_name_the_bad_item():
+    from gacl_jax.config import parse_overrides
+
+    assert parse_overrides([" nav.collision = scene", "num_envs=64", "vae.beta=0.1=x"]) == {
+        "nav.collision": "scene", "num_envs": "64", "vae.beta": "0.1=x"}
+    cfg = gj.Config.preset("nav", "tiny", **parse_overrides(["num_envs=8", "nav.collision=scene"]))
+    assert (cfg.num_envs, cfg.nav.collision) == (8, "scene")
+    with pytest.raises(gj.ConfigError, match="FIELD=VALUE, got 'num_envs'"):
+        parse_overrides(["num_envs"])

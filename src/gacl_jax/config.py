@@ -131,6 +131,19 @@ class Config:
         return _from_dict(cls, d, "")
 
 
+def parse_overrides(items: list[str]) -> dict[str, str]:
+    """Command-line overrides ['FIELD=VALUE', ...] (dotted fields, as `--set`) -> {field: value}
+    for `Config.preset` / `Config.override`, which convert the strings; ConfigError for an item
+    without '='."""
+    out = {}
+    for item in items:
+        field, sep, value = item.partition("=")
+        if not sep:
+            raise v.ConfigError(f"--set expects FIELD=VALUE, got {item!r}")
+        out[field.strip()] = value.strip()
+    return out
+
+
 def _section_type(f: dataclasses.Field):
     hints = typing.get_type_hints(Config)
     t = hints.get(f.name)
