@@ -250,7 +250,7 @@ def test_scene_clearance_matches_numpy_and_mjx_contacts(nav, barn_real):
         reference = np.array([capsule_clearance(ends, p) for p in poses.astype(np.float64)])
         np.testing.assert_allclose(ours, reference, atol=1e-5)
         mjx_dist = np.asarray(contact_dist(env.model_for_task(task), jnp.asarray(poses)))
-        env_test = np.asarray(signed(task.grid, scene, jnp.asarray(poses)))
+        env_test = np.asarray(signed(env.hfield_high(task.grid), scene, jnp.asarray(poses)))
         assert np.all(env_test[ours < 0] < 0)  # touching a segment is a contact, inside or out
         clear = np.abs(env_test) > 1e-3
         np.testing.assert_array_equal((env_test < 0)[clear], (mjx_dist < 0)[clear])

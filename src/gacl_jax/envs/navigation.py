@@ -224,10 +224,10 @@ class NavEnv:
         """float32 [nrow * ncol]: `hfield_data` of the map, MuJoCo's layout (row-major, rows along y)."""
         return self.hfield_high(grid).astype(jnp.float32).ravel()
 
-    def chassis_clearance(self, grid: jax.Array, scene: lidar.Scene, pose: jax.Array) -> jax.Array:
+    def chassis_clearance(self, high: jax.Array, scene: lidar.Scene, pose: jax.Array) -> jax.Array:
         """float32 []: signed distance (m) of the chassis capsule at `pose` (x, y, yaw) from the
-        obstacles of the map `grid` (its level set `scene`), negative when it overlaps one:
-        `collision="scene"`'s contact test. A capsule clear of every segment counts as inside when
+        obstacles of a map (`high`: its `hfield_high`; `scene`: its level set), negative when it
+        overlaps one: `collision="scene"`'s contact test. A capsule clear of every segment counts as inside when
         the heightfield vertex nearest its centre is high (it is then at least a radius from
         the boundary, where the nearest vertex, 0.053 m away at most, lies on its side)."""
         heading = jnp.stack([jnp.cos(pose[2]), jnp.sin(pose[2])]) * self._chassis_half_length
@@ -235,7 +235,7 @@ class NavEnv:
         x0, y0 = self.layout.origin
         col = jnp.clip(jnp.round((pose[0] - x0) / self.layout.spacing).astype(jnp.int32), 0, self.layout.ncol - 1)
         row = jnp.clip(jnp.round((pose[1] - y0) / self.layout.spacing).astype(jnp.int32), 0, self.layout.nrow - 1)
-        inside = self.hfield_high(grid)[row, col]
+        inside = high[row, col]
         return jnp.where(inside, -outside - 2 * self._chassis_radius, outside)
 
     def model_for_task(self, task: barn.NavTask) -> mjx.Model:
@@ -274,6 +274,7 @@ class NavEnv:
         task = state.task
         model = self.model_for_task(task)
         start_pose = state.data.qpos
+        high = self.hfield_high(task.grid) if cfg.collision == "scene" else None  # once, not per substep
 
         def substep(data, _):
             yaw = data.qpos[2]
@@ -281,7 +282,7 @@ class NavEnv:
             data = _advance(model, data)
             if cfg.collision == "mjx":
                 return data, jnp.min(_contact(data).dist)
-            return data, self.chassis_clearance(task.grid, state.info["scene"], data.qpos)
+            return data, self.chassis_clearance(high, state.info["scene"], data.qpos)
 
         data, min_dist = jax.lax.scan(substep, state.data, None, length=cfg.substeps)
         pose = data.qpos
