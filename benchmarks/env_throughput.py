@@ -11,13 +11,12 @@ Works for any env of `gacl_jax.envs.make` that exposes `sys`, `mj_model`, `n_sub
 `model_for_task(task)` (nav and quadruped). `--variant FIELD=V,...` times the env with those
 overrides of its config, one row per variant, in one process. The per-env physics models batch
 only the model leaves that `model_for_task` changes (the heightfields). `--brax-ant` also times
-brax's MJX `ant` on a flat floor, the reference cost of a 3D legged model. Timings exclude compilation (reported
-apart); nothing here needs a GPU, but the numbers only mean something on one.
+brax's MJX `ant` on a flat floor, the reference cost of a 3D legged model. Timings exclude
+compilation (reported apart); nothing here needs a GPU, but the numbers only mean something on one.
 """
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import pathlib
 import platform
@@ -30,6 +29,7 @@ import numpy as np
 from mujoco import mjx
 
 import gacl_jax as gj
+from gacl_jax.config import parse_overrides
 from gacl_jax.envs.navigation import NavEnv, NavEnvConfig
 from gacl_jax.envs.quadruped import QuadrupedEnvConfig
 
@@ -120,27 +120,16 @@ def sample_tasks(env, key, n: int):
 ENV_CONFIGS = {"nav": NavEnvConfig, "quadruped": QuadrupedEnvConfig}
 
 
-def parse_variant(text: str, config_class) -> dict:
-    """'contacts=feet,solver_iterations=1' -> overrides of the env config `config_class` (numbers
-    where they parse); argparse.ArgumentTypeError naming the bad field or value."""
-    fields = {f.name for f in dataclasses.fields(config_class)}
-    out = {}
-    for item in text.split(","):
-        name, sep, value = item.partition("=")
-        if not sep or name not in fields:
-            raise argparse.ArgumentTypeError(f"--variant: expected FIELD=VALUE of {config_class.__name__}, got {item!r}")
-        for number in (int, float):
-            try:
-                value = number(value)
-                break
-            except ValueError:
-                pass
-        out[name] = value
+def parse_variant(text: str, env: str) -> dict:
+    """'contacts=feet,solver_iterations=1' -> {field: value} overrides of the env's config
+    section (`Config.nav` / `Config.quadruped`), read and validated by `Config.override` as
+    run.py's --set; argparse.ArgumentTypeError naming the bad field or value."""
     try:
-        config_class(**out)
-    except ValueError as e:  # ConfigError: names the field and the bad value
-        raise argparse.ArgumentTypeError(str(e)) from e
-    return out
+        overrides = parse_overrides(text.split(","))
+        section = getattr(gj.Config(env=env).override({f"{env}.{k}": x for k, x in overrides.items()}), env)
+    except gj.ConfigError as e:
+        raise argparse.ArgumentTypeError(f"--variant: {e}") from e
+    return {k: getattr(section, k) for k in overrides}
 
 
 def bench_env(name: str, batch: int, steps: int, seed: int = 0, variant: dict | None = None) -> dict:
@@ -204,7 +193,7 @@ def main(argv=None) -> list[dict]:
     parser.add_argument("--json", type=pathlib.Path, help="write the results here")
     args = parser.parse_args(argv)
     try:
-        variants = [parse_variant(text, ENV_CONFIGS[args.env]) for text in args.variant or []]
+        variants = [parse_variant(text, args.env) for text in args.variant or []]
     except argparse.ArgumentTypeError as e:
         parser.error(str(e))
 

@@ -52,14 +52,14 @@ def test_ppo_vs_brax_runs_both_trainers_on_the_same_batch(tmp_path):
 
 def test_env_throughput_variants_parse_against_the_env_config():
     bench = scripts.load("env_throughput", "benchmarks")
-    assert bench.parse_variant("substeps=4", bench.NavEnvConfig) == {"substeps": 4}
-    assert bench.parse_variant("contacts=feet,kp=30.5", bench.QuadrupedEnvConfig) == {"contacts": "feet", "kp": 30.5}
-    for text, cls, match in (("contacts=feet", bench.NavEnvConfig, "NavEnvConfig"),
-                             ("substeps=2", bench.NavEnvConfig, "nav.substeps"),
-                             ("ls_iterations=1.5", bench.QuadrupedEnvConfig, "quadruped.ls_iterations"),
-                             ("kp", bench.QuadrupedEnvConfig, "FIELD=VALUE")):
+    assert bench.parse_variant("substeps=4", "nav") == {"substeps": 4}
+    assert bench.parse_variant("contacts=feet,kp=30.5", "quadruped") == {"contacts": "feet", "kp": 30.5}
+    for text, env, match in (("contacts=feet", "nav", "NavEnvConfig"),
+                             ("substeps=2", "nav", "nav.substeps"),
+                             ("ls_iterations=1.5", "quadruped", "quadruped.ls_iterations"),
+                             ("kp", "quadruped", "FIELD=VALUE")):
         with pytest.raises(argparse.ArgumentTypeError, match=match):
-            bench.parse_variant(text, cls)
+            bench.parse_variant(text, env)
 
 
 @pytest.mark.slow
