@@ -18,12 +18,12 @@ run_stage() {
     env_quad) stage env_quad 150 python3 benchmarks/env_throughput.py --env quadruped --batch 1024 4096 16384 --steps 20 --brax-ant --json "$OUT/env_quad.json" ;;
     sharded_n1) stage sharded_n1 170 python3 benchmarks/train_throughput.py --env nav --methods gacl --envs 1024 --outer-steps 1 --repeats 3 --devices 1 --compare-plain --json "$OUT/sharded_n1.json" ;;
     train_nav) stage train_nav 330 python3 benchmarks/train_throughput.py --env nav --methods base gacl --envs 128 1024 4096 --outer-steps 1 --repeats 2 --json "$OUT/train_nav.json" ;;
-    train_nav_scene) stage train_nav_scene 330 python3 benchmarks/train_throughput.py --env nav --methods base gacl --envs 1024 4096 --outer-steps 1 --repeats 2 --set nav.collision=scene --json "$OUT/train_nav_scene.json" ;;
+    train_nav_mjx) stage train_nav_mjx 330 python3 benchmarks/train_throughput.py --env nav --methods base gacl --envs 1024 4096 --outer-steps 1 --repeats 2 --set nav.collision=mjx --json "$OUT/train_nav_mjx.json" ;;
     cost_nav) stage cost_nav 150 python3 benchmarks/cost_split.py --env nav --envs 1024 --repeats 2 --json "$OUT/cost_nav.json" ;;
-    *) echo "unknown stage $1 (env_nav nav_variants quad_variants env_quad sharded_n1 train_nav train_nav_scene cost_nav)"; return 2 ;;
+    *) echo "unknown stage $1 (env_nav nav_variants quad_variants env_quad sharded_n1 train_nav train_nav_mjx cost_nav)"; return 2 ;;
   esac
 }
-for name in "${@:-env_nav nav_variants quad_variants env_quad sharded_n1 train_nav train_nav_scene cost_nav}"; do
+for name in "${@:-env_nav nav_variants quad_variants env_quad sharded_n1 train_nav train_nav_mjx cost_nav}"; do
   for s in $name; do run_stage "$s"; done
 done
 echo done

@@ -4,7 +4,7 @@ all three updates) and of Base RL, against the number of parallel envs.
     python benchmarks/train_throughput.py --env nav --methods gacl base --envs 128 1024 4096 \\
         --outer-steps 5 --json out.json
     python benchmarks/train_throughput.py --env nav --methods base --envs 128 --devices 1 --compare-plain
-    python benchmarks/train_throughput.py --env nav --envs 4096 --set nav.collision=scene
+    python benchmarks/train_throughput.py --env nav --envs 4096 --set nav.collision=mjx
 
 `--devices N` times the sharded program (`Config.num_devices` = N: the envs split over N
 devices); `--compare-plain` also times the plain one-device program (num_devices None) in the
@@ -29,7 +29,7 @@ import jax
 
 def measure(env: str, method: str, num_envs: int, rollout_steps: int, outer_steps: int, repeats: int,
             seeds: int, reference=None, num_devices: int | None = None, overrides: dict | None = None) -> dict:
-    """overrides: dotted config fields (as run.py's --set), e.g. {'nav.collision': 'scene'}."""
+    """overrides: dotted config fields (as run.py's --set), e.g. {"nav.collision": "mjx"}."""
     import gacl_jax as gj
     from gacl_jax.experiment import over_seeds
 
@@ -83,7 +83,7 @@ def main(argv=None) -> int:
     p.add_argument("--compare-plain", action="store_true",
                    help="with --devices: also time the plain program in the same process, and the ratio")
     p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
-                   help="override a config field, dotted (repeatable), as in run.py: --set nav.collision=scene")
+                   help="override a config field, dotted (repeatable), as in run.py: --set nav.collision=mjx")
     p.add_argument("--json", default=None)
     args = p.parse_args(argv)
     import gacl_jax as gj

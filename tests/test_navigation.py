@@ -222,15 +222,24 @@ def _real_task(barn_real, m):
     return make_task(barn_real["grids"][m], barn_real["paths"][m][:n])
 
 
-def test_scene_clearance_matches_numpy_and_mjx_contacts(nav, barn_real):
-    """collision="scene"'s test at random poses near the obstacles of real maps: `lidar.clearance`
-    equals the float64 NumPy reference, and `chassis_clearance` (which adds a capsule wholly
-    inside an obstacle) has the sign of MJX's capsule-heightfield contact wherever it is more
-    than 1 mm from zero."""
+@pytest.fixture(scope="module")
+def mjx_collision_env():
+    """The nav env with collision="mjx" (MuJoCo's contacts), the default's independent reference."""
+    env = navigation.NavEnv(navigation.NavEnvConfig(collision="mjx"))
+    return env, jax.jit(jax.vmap(env.reset)), jax.jit(jax.vmap(env.step))
+
+
+def test_scene_clearance_matches_numpy_and_mjx_contacts(nav, mjx_collision_env, barn_real):
+    """The default collision="scene" test at random poses near the obstacles of real maps:
+    `lidar.clearance` equals the float64 NumPy reference, and `chassis_clearance` (which adds a
+    capsule wholly inside an obstacle) has the sign of MJX's capsule-heightfield contact wherever
+    it is more than 1 mm from zero."""
     env, _, _ = nav
+    assert env.config.collision == "scene"
+    mjx_env, _, _ = mjx_collision_env
     rng = np.random.default_rng(0)
     contact_dist = jax.jit(jax.vmap(lambda model, qpos: jnp.min(navigation._contact(
-        mjx.fwd_position(model, env._data_template.replace(qpos=qpos))).dist), in_axes=(None, 0)))
+        mjx.fwd_position(model, mjx_env._data_template.replace(qpos=qpos))).dist), in_axes=(None, 0)))
     def capsule_axis(pose):
         heading = jnp.stack([jnp.cos(pose[2]), jnp.sin(pose[2])]) * HALF_LENGTH
         return pose[:2] - heading, pose[:2] + heading
@@ -249,7 +258,7 @@ def test_scene_clearance_matches_numpy_and_mjx_contacts(nav, barn_real):
         ours = np.asarray(clearance(scene, jnp.asarray(poses)))
         reference = np.array([capsule_clearance(ends, p) for p in poses.astype(np.float64)])
         np.testing.assert_allclose(ours, reference, atol=1e-5)
-        mjx_dist = np.asarray(contact_dist(env.model_for_task(task), jnp.asarray(poses)))
+        mjx_dist = np.asarray(contact_dist(mjx_env.model_for_task(task), jnp.asarray(poses)))
         env_test = np.asarray(signed(env.hfield_high(task.grid), scene, jnp.asarray(poses)))
         assert np.all(env_test[ours < 0] < 0)  # touching a segment is a contact, inside or out
         clear = np.abs(env_test) > 1e-3
@@ -258,12 +267,14 @@ def test_scene_clearance_matches_numpy_and_mjx_contacts(nav, barn_real):
     assert 0.1 < np.mean(signs) < 0.9, "the sample holds both contacts and clear poses"
 
 
-def test_scene_collision_env_steps_like_the_mjx_env(nav, barn_real):
-    """collision="scene": no MJX contacts at all, and the same episodes (poses, collisions,
-    rewards, auto-resets) as the default env under the same random actions on real maps."""
-    env, reset, step = nav
-    scene_env = navigation.NavEnv(navigation.NavEnvConfig(collision="scene"))
+def test_scene_collision_env_steps_like_the_mjx_env(nav, mjx_collision_env, barn_real):
+    """The default collision="scene": no MJX contacts at all, and the same episodes (poses,
+    collisions, rewards, auto-resets) as the collision="mjx" env under the same random actions
+    on real maps."""
+    env, reset, step = mjx_collision_env
+    scene_env, scene_reset, scene_step = nav
     assert navigation._contact(scene_env._data_template).dist.shape[0] == 0
+    assert navigation._contact(env._data_template).dist.shape[0] > 0
     # env 0 backs into the corridor's closing wall, env 1 turns into the side wall of the open
     # world; the others drive at random through real maps
     tasks = stack([make_task(walls_only(), straight_path()), make_task(walls_only(), straight_path())]
@@ -273,7 +284,7 @@ def test_scene_collision_env_steps_like_the_mjx_env(nav, barn_real):
     actions = actions.at[:, 0].set(jnp.array([-1.0, 0.0])).at[:, 1].set(jnp.array([0.5, 0.1]))
     runs = []
     for e, (e_reset, e_step) in ((env, (reset, step)),
-                                 (scene_env, (jax.jit(jax.vmap(scene_env.reset)), jax.jit(jax.vmap(scene_env.step))))):
+                                 (scene_env, (scene_reset, scene_step))):
         state, trace = e_reset(keys, tasks), []
         for a in actions:
             state = e_step(state, a)

@@ -14,8 +14,8 @@ heightfield. The triangulated surface then crosses half height exactly on the ce
 45-degree chamfers of s / 2 at some corners (u = 2: 3.75 cm). The corridor's closing wall sits on
 the nearest vertex boundary at or behind x = -5 (u = 2: x = -5.025). The robot's chassis is a
 horizontal capsule (0.42 x 0.31 m footprint) at the heightfield's half height, colliding with
-the heightfield only (MJX collides heightfields with spheres, capsules and boxes; the capsule
-costs 7 x 7 grid squares per check at u = 2). The LiDAR scans in the same plane, exactly against
+the heightfield only (with collision="mjx": MJX collides heightfields with spheres, capsules and
+boxes; the capsule costs 7 x 7 grid squares per check at u = 2). The LiDAR scans in the same plane, exactly against
 the half-height level set of the same triangulated heightfield (`gacl_jax.envs.lidar`), so what
 it sees is what collides. Obstacle sides are steep (1 m rise over s), so the capsule touches them
 within 0.5 mm of where a vertical wall on the cell edge would be.
@@ -27,11 +27,15 @@ targets (v cos yaw, v sin yaw, omega). One env step is `control_dt` = 0.2 s of `
 (kinematics and collision), so every substep's end pose is checked for contact and the step's
 data is consistent with its final pose. At 2 m/s the robot moves 8 cm per substep, far less than
 the 0.15 m + 0.42 m it takes to pass an obstacle, so collisions cannot tunnel.
-`collision="scene"` replaces MuJoCo's contact test by the chassis capsule's distance to the
+Collision test (`collision`): by default ("scene") the chassis capsule's distance to the
 half-height level set that the LiDAR scans (the cached scene; `lidar.clearance`), with MJX then
-computing no contacts at all. An episode ends at its first contact, so no contact force is ever
-used, and with the field's steep sides the two tests agree to within about 0.5 mm (the capsule's
-widest section is at the level set's height; tested against MJX on real maps).
+computing no contacts at all; "mjx" uses MuJoCo's capsule-heightfield contacts instead. An
+episode ends at its first contact, so no contact force is ever used, and with the field's steep
+sides the two tests agree to within about 0.5 mm (the capsule's widest section is at the level
+set's height; tested against MJX on real maps); a collision step's final pose then lacks MJX's
+small push back. "scene" is the default because the heightfield contacts were nearly all of the
+physics: on one H100 the env ran 2.0-2.5x and the whole GACL loop 2.07x faster with it
+(benchmarks/RESULTS.md, 2026-12-14).
 
 Actions are in [-1, 1]^2 (clipped): v = v_min + (a0 + 1) / 2 * (v_max - v_min) (default [-1, 2]
 m/s, so a0 = 0 is 0.5 m/s) and omega = a1 * omega_max (default 3.14 rad/s). A NaN entry is
@@ -97,7 +101,7 @@ class NavEnvConfig:
     lidar_range: float = 5.0
     control_dt: float = 0.2  # seconds per env step
     substeps: int = 5  # physics substeps per env step
-    collision: str = "mjx"  # "mjx" (MuJoCo's capsule-heightfield contacts) or "scene" (see NavEnv)
+    collision: str = "scene"  # "scene" (the chassis vs the LiDAR's level set) or "mjx" (MJX contacts); see NavEnv
     hfield_upsample: int = 2  # heightfield vertices per map cell and axis
     lidar_segments: int = 768  # budget of level-set segments of the field (real maps: 77-435)
     frame_stack: int = 1
