@@ -3,11 +3,14 @@ same held-out tasks, with the paper's metrics per seed and over seeds.
 
     python experiments/evaluate.py runs/nav-gacl-1 runs/nav-base-1 --tasks 1000 --controllers
     python experiments/evaluate.py runs/ --maps ../shared/data/barn/barn_train.npz --json eval.json
+    python experiments/evaluate.py runs/quad-base-1 --tasks 200 --level 0 --level 0.5 --level 1
 
 Each positional argument is a run folder (it holds config.json) or a folder of run folders. The
 tasks: `--tasks N` held-out tasks of the deployment generator (reserved seed, disjoint from
-each run's reference set), or the maps of `--maps FILE.npz` (BARN format; navigation). Prints a
-markdown table per metric set: mean +- std over seeds, the 95 % bootstrap interval of the mean
+each run's reference set), or the maps of `--maps FILE.npz` (BARN format; navigation); for the
+quadruped, `--level L` (repeatable) evaluates on N generated corridors all at terrain difficulty
+level L in [0, 1] (0 = flat and open, 0.5 = the middle, 1 = the hardest), one table per level,
+instead of levels drawn from U(0, 1). Prints a markdown table per metric set: mean +- std over seeds, the 95 % bootstrap interval of the mean
 and the interquartile mean; `--json` writes every number, `--csv` one row per run and seed.
 """
 from __future__ import annotations
@@ -66,6 +69,8 @@ def main(argv=None) -> int:
     p.add_argument("--tasks", type=int, default=1000, help="held-out generated tasks")
     p.add_argument("--maps", default=None, help=".npz of maps to evaluate on instead (BARN format)")
     p.add_argument("--controllers", action="store_true", help="navigation: also straight_line and path_follower")
+    p.add_argument("--level", type=float, action="append", default=None,
+                   help="quadruped: evaluate at this terrain difficulty level in [0, 1] (repeatable)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", default=None)
     p.add_argument("--csv", default=None)
@@ -83,31 +88,42 @@ def main(argv=None) -> int:
         raise SystemExit(f"evaluate one env at a time, got {sorted(envs) or 'none (pass --env or runs)'}")
     env_name = envs.pop()
     base_cfg = next(iter(loaded.values()))[0] if loaded else gj.Config.preset(env_name, "tiny")
-    if args.maps:
-        from gacl_jax.tasks.reference import load_reference
-
-        tasks = load_reference(args.maps)
-    else:
-        tasks = ev.held_out_tasks(base_cfg, args.tasks)
-    num_tasks = jax.tree.leaves(tasks)[0].shape[0]
-    print(f"{env_name}: {num_tasks} tasks ({args.maps or 'held-out generated'})", flush=True)
-
+    if args.level is not None and (args.maps or env_name != "quadruped"):
+        raise SystemExit("--level: quadruped generated tasks only (not with --maps, not for navigation)")
+    if args.level is not None and not all(0.0 <= level <= 1.0 for level in args.level):
+        raise SystemExit(f"--level: each level must be in [0, 1], got {args.level}")
     key = jax.random.PRNGKey(args.seed)
-    results = {}
-    for name, (cfg, agents) in loaded.items():
-        results[name] = ev.evaluate_student(cfg, agents, key, seed_axis=True, tasks=tasks)
-        print(f"  {name}: success {results[name]['mean']['success']:.3f}", flush=True)
-    if args.controllers:
-        if env_name != "nav":
-            raise SystemExit("--controllers: navigation only")
-        for name in CONTROLLERS:
-            results[name] = ev.evaluate_controller(base_cfg, name, key, tasks=tasks)
-            print(f"  {name}: success {results[name]['mean']['success']:.3f}", flush=True)
+    metrics = NAV_METRICS if env_name == "nav" else QUADRUPED_METRICS
+    results, blocks = {}, []
+    for level in args.level or [None]:
+        if args.maps:
+            from gacl_jax.tasks.reference import load_reference
 
-    print(table(results, NAV_METRICS if env_name == "nav" else QUADRUPED_METRICS))
+            tasks, source = load_reference(args.maps), args.maps
+        else:
+            tasks = ev.held_out_tasks(base_cfg, args.tasks, level=level)
+            source = f"held-out:{args.tasks}" + ("" if level is None else f"@level={level:g}")
+        num_tasks = jax.tree.leaves(tasks)[0].shape[0]
+        print(f"{env_name}: {num_tasks} tasks ({source})", flush=True)
+        suffix = "" if level is None else f" @ level {level:g}"
+        block = {}
+        for name, (cfg, agents) in loaded.items():
+            block[name + suffix] = ev.evaluate_student(cfg, agents, key, seed_axis=True, tasks=tasks)
+            print(f"  {name + suffix}: success {block[name + suffix]['mean']['success']:.3f}", flush=True)
+        if args.controllers:
+            if env_name != "nav":
+                raise SystemExit("--controllers: navigation only")
+            for name in CONTROLLERS:
+                block[name] = ev.evaluate_controller(base_cfg, name, key, tasks=tasks)
+                print(f"  {name}: success {block[name]['mean']['success']:.3f}", flush=True)
+        blocks.append((source, num_tasks, block))
+        results.update(block)
+
+    for source, num_tasks, block in blocks:
+        print(f"\n{num_tasks} tasks ({source})\n" + table(block, metrics))
     if args.json:
         pathlib.Path(args.json).write_text(json.dumps(
-            {"env": env_name, "tasks": args.maps or f"held-out:{args.tasks}", "num_tasks": int(num_tasks),
+            {"env": env_name, "tasks": [source for source, _, _ in blocks], "num_tasks": [n for _, n, _ in blocks],
              "results": {k: {**r, "per_seed": {m: v.tolist() for m, v in r["per_seed"].items()}}
                          for k, r in results.items()}}, indent=2))
     if args.csv:

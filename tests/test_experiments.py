@@ -195,3 +195,27 @@ def test_reproduce_tables_cover_both_envs(tmp_path):
     assert rows[3]["distance_mean"] == "0.5" and rows[3]["speed_mean"] == "" and rows[3]["success_mean"] == "0.75"
     text = (tmp_path / "results.md").read_text()
     assert "## nav: 8 held-out tasks, 2 seed(s)" in text and "## quadruped: 8 held-out tasks" in text
+
+
+def test_held_out_tasks_at_fixed_levels():
+    """`level` fixes every held-out corridor's difficulty: flat and open at 0, D_loc rising with the
+    level on the same features; levels are the quadruped's, and must lie in [0, 1]."""
+    from gacl_jax.tasks import terrain
+
+    cfg = gj.Config.preset("quadruped", "tiny")
+    by_level = {level: ev.held_out_tasks(cfg, 6, level=level) for level in (0.0, 0.5, 1.0)}
+    d = {level: np.asarray(terrain.difficulty(t, cfg.terrain)["D_loc"]) for level, t in by_level.items()}
+    assert np.all(d[0.0] == 0) and np.all(d[0.5] > 0) and np.all(d[1.0] > d[0.5])
+    np.testing.assert_array_equal(np.asarray(by_level[0.0].start), np.asarray(by_level[1.0].start))
+    drawn = np.asarray(terrain.difficulty(ev.held_out_tasks(cfg, 6), cfg.terrain)["D_loc"])
+    assert not np.all(np.isin(drawn, np.concatenate(list(d.values()))))  # U(0, 1) levels otherwise
+    with pytest.raises(ValueError, match="level: must be in"):
+        ev.held_out_tasks(cfg, 6, level=1.5)
+    with pytest.raises(ValueError, match="level: difficulty levels belong to the quadruped"):
+        ev.held_out_tasks(_cfg(), 6, level=0.5)
+
+
+def test_evaluate_cli_levels_are_for_the_quadruped(base_run):
+    out, _ = base_run
+    with pytest.raises(SystemExit, match="--level: quadruped"):
+        scripts.load("evaluate").main([str(out), "--tasks", "4", "--level", "0.5"])

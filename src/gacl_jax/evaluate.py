@@ -22,14 +22,26 @@ from gacl_jax.config import Config
 DEFAULT_NUM_TASKS = 1000
 
 
-def held_out_tasks(cfg: Config, num_tasks: int = DEFAULT_NUM_TASKS, reference: Any = None) -> Any:
+def held_out_tasks(cfg: Config, num_tasks: int = DEFAULT_NUM_TASKS, reference: Any = None,
+                   level: float | None = None) -> Any:
     """`num_tasks` tasks from the deployment generator under a reserved seed, with any task that
-    also appears in `reference` (the training set T_real) removed."""
-    return _held_out(domains.make(cfg, reference), num_tasks)
+    also appears in `reference` (the training set T_real) removed. `level` (quadruped only, in
+    [0, 1]): all tasks at that terrain difficulty level instead of levels drawn from U(0, 1); the
+    same seed gives the same terrain features at every level, only their amplitudes differ."""
+    if level is not None:
+        if cfg.env != "quadruped":
+            raise ValueError(f"level: difficulty levels belong to the quadruped's terrain generator, not to {cfg.env!r}")
+        if not 0.0 <= float(level) <= 1.0:
+            raise ValueError(f"level: must be in [0, 1], got {level}")
+    return _held_out(domains.make(cfg, reference), num_tasks, level)
 
 
-def _held_out(domain: domains.Domain, num_tasks: int) -> Any:
-    tasks = domain.env.sample_target_tasks(jax.random.PRNGKey(domains.HELD_OUT_SEED), num_tasks)
+def _held_out(domain: domains.Domain, num_tasks: int, level: float | None = None) -> Any:
+    key = jax.random.PRNGKey(domains.HELD_OUT_SEED)
+    if level is None:
+        tasks = domain.env.sample_target_tasks(key, num_tasks)
+    else:
+        tasks = domain.env.sample_target_tasks(key, num_tasks, level=level)
     keep = ~_appears_in(tasks, domain.reference)
     if keep.all():
         return tasks

@@ -193,9 +193,10 @@ class QuadrupedEnv:
 
     # ---- tasks -------------------------------------------------------------------------------
 
-    def sample_target_tasks(self, key: jax.Array, n: int) -> TerrainTask:
-        """`n` corridors from `terrain.generate` with levels drawn from U(0, 1)."""
-        return terrain.generate(key, n, self.terrain_config)
+    def sample_target_tasks(self, key: jax.Array, n: int, level=None) -> TerrainTask:
+        """`n` corridors from `terrain.generate`, with levels drawn from U(0, 1) or, given
+        `level` (a number in [0, 1]), all at that difficulty level."""
+        return terrain.generate(key, n, self.terrain_config, level=level)
 
     def model_for_task(self, task: TerrainTask) -> mjx.Model:
         """The MJX model with this task's floor and ceiling in `hfield_data`."""
