@@ -11,12 +11,15 @@ Works for any env of `gacl_jax.envs.make` that exposes `sys`, `mj_model`, `n_sub
 `model_for_task(task)` (nav and quadruped). `--variant FIELD=V,...` times the env with those
 overrides of its config, one row per variant, in one process. The per-env physics models batch
 only the model leaves that `model_for_task` changes (the heightfields). `--brax-ant` also times
-brax's MJX `ant` on a flat floor, the reference cost of a 3D legged model. Timings exclude
+brax's MJX `ant` on a flat floor, the reference cost of a 3D legged model. For navigation a
+third column times the LiDAR alone (720-beam scans of the same cached scenes, "scans/s"), so
+that an env step splits into physics, LiDAR and the rest (observation, reward, auto-reset). Timings exclude
 compilation (reported apart); nothing here needs a GPU, but the numbers only mean something on one.
 """
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import pathlib
 import platform
@@ -30,6 +33,7 @@ from mujoco import mjx
 
 import gacl_jax as gj
 from gacl_jax.config import parse_overrides
+from gacl_jax.envs import lidar
 from gacl_jax.envs.navigation import NavEnv, NavEnvConfig
 from gacl_jax.envs.quadruped import QuadrupedEnvConfig
 
@@ -102,6 +106,22 @@ def physics_rollout(env, model_of, steps: int):
     return jax.jit(rollout)
 
 
+def lidar_rollout(env, steps: int):
+    """jit(scenes, poses, key) -> float32 []: `steps` vmapped LiDAR scans of the cached scenes
+    from poses jittered every step (so that no scan can be hoisted out of the loop): what the
+    nav env's observation costs by itself."""
+    scan = jax.vmap(functools.partial(lidar.scan, max_range=env.config.lidar_range))
+
+    def rollout(scenes, poses, key):
+        def body(total, key):
+            jitter = jax.random.uniform(key, poses.shape, minval=-0.05, maxval=0.05)
+            return total + jnp.sum(scan(scenes, poses + jitter)), None
+
+        return jax.lax.scan(body, jnp.float32(0.0), jax.random.split(key, steps))[0]
+
+    return jax.jit(rollout)
+
+
 def sample_tasks(env, key, n: int):
     try:
         return env.sample_target_tasks(key, n)
@@ -147,6 +167,9 @@ def bench_env(name: str, batch: int, steps: int, seed: int = 0, variant: dict | 
     t = timed(physics_rollout(env, model_of, steps), leaves, state.data, key_run, steps=steps)
     out.update(physics_compile_s=t["compile_s"], physics_env_steps_per_s=batch * steps / t["run_s"],
                physics_substeps_per_s=batch * steps * env.n_substeps / t["run_s"])
+    if isinstance(env, NavEnv):
+        t = timed(lidar_rollout(env, steps), state.info["scene"], state.data.qpos, key_run, steps=steps)
+        out.update(lidar_compile_s=t["compile_s"], lidar_scans_per_s=batch * steps / t["run_s"])
     return out
 
 
@@ -177,7 +200,8 @@ def _row(r: dict) -> str:
 
     return (f"{r['env']:<10} {r['batch']:>6} {r['n_substeps']:>8} {num('env_compile_s', '.1f'):>9} "
             f"{num('env_steps_per_s', '.0f'):>12} {num('physics_compile_s', '.1f'):>14} "
-            f"{num('physics_env_steps_per_s', '.0f'):>15} {num('physics_substeps_per_s', '.0f'):>12}")
+            f"{num('physics_env_steps_per_s', '.0f'):>15} {num('physics_substeps_per_s', '.0f'):>12} "
+            f"{num('lidar_scans_per_s', '.0f'):>12}")
 
 
 def main(argv=None) -> list[dict]:
@@ -201,7 +225,7 @@ def main(argv=None) -> list[dict]:
     print(f"# {jax.devices()[0].device_kind} ({jax.default_backend()}), jax {jax.__version__}, "
           f"{args.steps} env steps per timed call")
     print(f"{'env':<10} {'batch':>6} {'substeps':>8} {'compile s':>9} {'env steps/s':>12} "
-          f"{'phys compile s':>14} {'physics steps/s':>15} {'substeps/s':>12}")
+          f"{'phys compile s':>14} {'physics steps/s':>15} {'substeps/s':>12} {'scans/s':>12}")
     for batch in args.batch:
         rows = [bench_env(args.env, batch, args.steps, variant=x) for x in variants or [None]]
         if args.brax_ant:

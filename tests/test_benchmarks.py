@@ -3,9 +3,14 @@ never asserted), called in-process through their `main(argv)`."""
 import argparse
 import json
 
+import jax
+import jax.numpy as jnp
+import numpy as np
 import pytest
 
+import gacl_jax as gj
 import scripts
+from gacl_jax.envs import lidar
 
 
 def test_train_throughput_compare_plain_needs_devices():
@@ -97,3 +102,24 @@ def test_vae_quality_sweep(barn_npz, tmp_path, capsys):
         assert r["prior_replaced"] <= 1.0 - r["prior_solvable"] + 1e-9
     with pytest.raises(SystemExit, match="unknown VAEConfig field 'betta'"):
         vq.parse_assignments(["betta=0.1"], many=True)
+
+
+def test_env_throughput_times_the_lidar_it_reports(tmp_path):
+    """The nav row's LiDAR column times exactly the env's scans: the timed program's total equals
+    720-beam scans of the same cached scenes from the same jittered poses, done directly."""
+    bench = scripts.load("env_throughput", "benchmarks")
+    env = gj.envs.make("nav")
+    tasks = env.sample_target_tasks(jax.random.key(0), 2)
+    state = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.key(1), 2), tasks)
+    key = jax.random.key(2)
+    total = bench.lidar_rollout(env, 2)(state.info["scene"], state.data.qpos, key)
+    expected = 0.0
+    for k in jax.random.split(key, 2):
+        poses = state.data.qpos + jax.random.uniform(k, state.data.qpos.shape, minval=-0.05, maxval=0.05)
+        expected += sum(float(jnp.sum(lidar.scan(jax.tree.map(lambda x: x[b], state.info["scene"]), poses[b])))
+                        for b in range(2))
+    np.testing.assert_allclose(float(total), expected, rtol=1e-5)
+    out = tmp_path / "nav.json"
+    bench.main(["--env", "nav", "--batch", "2", "--steps", "1", "--json", str(out)])
+    (row,) = json.loads(out.read_text())["results"]
+    assert row["lidar_scans_per_s"] > 0 and row["env_steps_per_s"] > 0

@@ -346,13 +346,18 @@ class NavEnv:
         """`_episode_start(state.next_task)` from the cache in `state.info`, rebuilt when stale
         (`next_task` replaced since the cache was made). The rebuild sits in a while loop, not a
         cond: under vmap a cond computes both branches for every env, whereas a while loop runs
-        its body only while some env needs it, so a batch with no stale env pays one compare."""
+        its body only while some env needs it, so a batch with no stale env pays one compare.
+        The body reads the task through the loop's flag: a body that only reads loop-invariant
+        values is hoisted out of the loop by XLA's invariant code motion and then runs every
+        step whether any env is stale or not (it did: 2.7x the cost of the step's own scan)."""
         info = state.info
         stale = jnp.any(jnp.stack([jnp.any(a != b) for a, b in zip(jax.tree.leaves(state.next_task),
                                                                      jax.tree.leaves(info["next_cached_for"]))]))
 
         def rebuild(carry):
-            return jnp.bool_(False), self._episode_start(state.next_task)
+            needed = carry[0]  # loop-variant, True here: keeps the rebuild inside the loop
+            task = jax.tree.map(lambda x: jnp.where(needed, x, jnp.zeros_like(x)), state.next_task)
+            return jnp.bool_(False), self._episode_start(task)
 
         _, (scene, obs) = jax.lax.while_loop(lambda carry: carry[0], rebuild,
                                              (stale, (info["next_scene"], info["next_obs"])))
