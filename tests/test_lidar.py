@@ -165,3 +165,56 @@ def test_scan_reads_every_valid_row_wherever_it_sits(world, which, seed):
     shuffled = scene.replace(**{f: getattr(scene, f)[order] for f in ("kind", "offset", "lo", "hi", "valid")})
     pose = jnp.array([0.3 + 3.9 * (seed % 97) / 97, 0.5 + 3.5 * (seed % 89) / 89, seed % 628 / 100.0])
     np.testing.assert_array_equal(np.asarray(scan(shuffled, pose)), np.asarray(scan(scene, pose)))
+
+
+def segment_distance_reference(p0, p1, q0, q1):
+    """float64 brute force: the minimum over a dense sampling of p0-p1 of the exact point-to-
+    segment distance to q0-q1 (distance to a segment is convex along a line, so golden-section
+    refinement of the sampled minimum is exact to float64 rounding)."""
+    p0, p1, q0, q1 = (np.asarray(a, np.float64) for a in (p0, p1, q0, q1))
+
+    def to_q(s):
+        p = p0 + s * (p1 - p0)
+        e = q1 - q0
+        t = np.clip(np.dot(p - q0, e) / max(np.dot(e, e), 1e-300), 0.0, 1.0)
+        return np.linalg.norm(q0 + t * e - p)
+
+    lo, hi = 0.0, 1.0
+    for _ in range(200):
+        a, b = lo + (hi - lo) * 0.382, lo + (hi - lo) * 0.618
+        if to_q(a) < to_q(b):
+            hi = b
+        else:
+            lo = a
+    return min(to_q(0.0), to_q(1.0), to_q(0.5 * (lo + hi)))
+
+
+@settings(max_examples=100, deadline=None)
+@given(rows=st.lists(st.tuples(st.sampled_from([lidar.HORIZONTAL, lidar.VERTICAL, lidar.DIAGONAL]),
+                               st.sampled_from([-0.3, 0.0, 0.15, 0.3]) | st.floats(-0.5, 0.5),
+                               st.floats(-0.6, 0.6), st.floats(0.0, 0.6)), min_size=1, max_size=6),
+       axis=st.tuples(st.sampled_from([-0.3, 0.0, 0.15, 0.3]) | st.floats(-0.5, 0.5),
+                      st.sampled_from([-0.3, 0.0, 0.15, 0.3]) | st.floats(-0.5, 0.5),
+                      st.sampled_from([0.0, np.pi / 2, np.pi / 4, np.pi]) | st.floats(-np.pi, np.pi),
+                      st.sampled_from([0.0, 0.055]) | st.floats(0.0, 0.3)),
+       padding=st.integers(0, 3))
+def test_clearance_is_the_exact_segment_distance(rows, axis, padding):
+    """`clearance` (+ radius) equals the float64 segment-to-segment distance to the nearest valid
+    row, for all three kinds, crossing, touching, collinear and parallel cases (the offsets and
+    axis sampled on a coarse lattice as well as at random), and padding rows are ignored."""
+    x, y, yaw, half = axis
+    p0 = np.array([x - half * np.cos(yaw), y - half * np.sin(yaw)])
+    p1 = np.array([x + half * np.cos(yaw), y + half * np.sin(yaw)])
+    kind, offset, lo, length = (np.array(c) for c in zip(*rows))
+    n = len(rows) + padding
+    pad = lambda a, fill: np.concatenate([a, np.full(padding, fill, a.dtype)])
+    scene = lidar.Scene(kind=jnp.asarray(pad(kind.astype(np.int32), 0)),
+                        offset=jnp.asarray(pad(offset.astype(np.float32), 0.0)),
+                        lo=jnp.asarray(pad(lo.astype(np.float32), -1.0)),
+                        hi=jnp.asarray(pad((lo + length).astype(np.float32), 1.0)),
+                        valid=jnp.asarray(np.arange(n) < len(rows)), dropped=jnp.int32(0))
+    ends = np.asarray(scene.endpoints(), np.float64)[:len(rows)]
+    expected = min(segment_distance_reference(p0, p1, e[:2], e[2:]) for e in ends)
+    got = float(jax.jit(lidar.clearance, static_argnums=3)(scene, jnp.asarray(p0, jnp.float32),
+                                                          jnp.asarray(p1, jnp.float32), 0.1)) + 0.1
+    np.testing.assert_allclose(got, expected, atol=2e-6)

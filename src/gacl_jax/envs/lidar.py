@@ -156,28 +156,41 @@ def union(*scenes: Scene) -> Scene:
 def clearance(scene: Scene, p0: jax.Array, p1: jax.Array, radius: float) -> jax.Array:
     """float32 []: distance from the segment p0-p1 (float32 [2] each) to the nearest valid segment
     of `scene`, minus `radius`: negative when a capsule of that axis and radius overlaps the
-    scene's geometry (zero distance where the segments cross). Jittable; padding rows are skipped."""
+    scene's geometry (zero distance where the segments cross). Jittable; padding rows are skipped.
+
+    Two segments that do not cross are as far apart as the nearest of their four endpoints is
+    from the other segment; they cross when each one's endpoints lie strictly on both sides of
+    the other's line (touching is an endpoint at distance 0). Everything per row is products,
+    compares and clamps on squared distances, with one square root at the end: the divisions
+    (by the rows' squared lengths) depend on the scene alone, which the nav env's substep loop
+    keeps fixed, so XLA computes them once per env step, not per substep.
+    """
+    # x and y apart, [N] each (arrays of trailing size 2 vectorise poorly)
     ends = scene.endpoints()
-    q0, q1 = ends[:, :2], ends[:, 2:]  # [N, 2]
+    ax, ay, bx, by = ends[..., 0], ends[..., 1], ends[..., 2], ends[..., 3]
     p0, p1 = jnp.asarray(p0, jnp.float32), jnp.asarray(p1, jnp.float32)
+    (px, py), (qx, qy) = p0, p1
+    dx, dy, ex, ey = qx - px, qy - py, bx - ax, by - ay  # the axis, the rows
+    inverse_d = 1.0 / jnp.maximum(dx * dx + dy * dy, 1e-12)
+    inverse_e = 1.0 / jnp.maximum(ex * ex + ey * ey, 1e-12)
 
-    def cross(a, b):
-        return a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
+    def squared_to_rows(x, y):  # a point -> squared distance to every row [N]
+        t = jnp.clip(((x - ax) * ex + (y - ay) * ey) * inverse_e, 0.0, 1.0)
+        gx, gy = ax + t * ex - x, ay + t * ey - y
+        return gx * gx + gy * gy
 
-    def point_to_segment(p, a, b):
-        ab = b - a
-        t = jnp.clip(jnp.sum((p - a) * ab, -1) / jnp.maximum(jnp.sum(ab * ab, -1), 1e-12), 0.0, 1.0)
-        return jnp.linalg.norm(a + t[..., None] * ab - p, axis=-1)
+    def squared_to_axis(x, y):  # points [N] -> squared distance to p0-p1 [N]
+        t = jnp.clip(((x - px) * dx + (y - py) * dy) * inverse_d, 0.0, 1.0)
+        gx, gy = px + t * dx - x, py + t * dy - y
+        return gx * gx + gy * gy
 
-    d1, d2, r = p1 - p0, q1 - q0, q0 - p0
-    denom = cross(d1, d2)
-    safe = jnp.where(denom != 0, denom, 1.0)
-    t, u = cross(r, d2) / safe, cross(r, d1) / safe
-    crossing = (denom != 0) & (t >= 0) & (t <= 1) & (u >= 0) & (u <= 1)
-    nearest = jnp.minimum(jnp.minimum(point_to_segment(p0, q0, q1), point_to_segment(p1, q0, q1)),
-                          jnp.minimum(point_to_segment(q0, p0, p1), point_to_segment(q1, p0, p1)))
-    distance = jnp.where(scene.valid, jnp.where(crossing, 0.0, nearest), jnp.inf)
-    return (jnp.min(distance) - radius).astype(jnp.float32)
+    nearest = jnp.minimum(jnp.minimum(squared_to_rows(px, py), squared_to_rows(qx, qy)),
+                          jnp.minimum(squared_to_axis(ax, ay), squared_to_axis(bx, by)))
+    # each segment's endpoints strictly on both sides of the other's line
+    rows_straddle = (dx * (ay - py) - dy * (ax - px)) * (dx * (by - py) - dy * (bx - px)) < 0
+    axis_straddles = (ex * (py - ay) - ey * (px - ax)) * (ex * (qy - ay) - ey * (qx - ax)) < 0
+    squared = jnp.where(scene.valid, jnp.where(rows_straddle & axis_straddles, 0.0, nearest), jnp.inf)
+    return (jnp.sqrt(jnp.min(squared)) - radius).astype(jnp.float32)
 
 
 def scan(scene: Scene, pose: jax.Array, max_range: float = DEFAULT_RANGE) -> jax.Array:
