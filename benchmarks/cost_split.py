@@ -8,8 +8,8 @@ Times each part of the loop as its own jitted sub-program (compiled first, then 
   physics        n_substeps vmapped mjx.step per env step (per-env heightfields), x T
   env step       the whole env step (physics + LiDAR or height sampling + obs + reward +
                  auto-reset), x T
-  sensing        nav: the LiDAR scans alone (2 per env step under vmap: this step's and the
-                 reset branch's), x T; quadruped: part of the env step (not split out)
+  sensing        nav: the LiDAR scans alone (one per env step: the next episode's first
+                 scan is cached), x T; quadruped: part of the env step (not split out)
   policy         the student's forward pass (sample + value) on [B, obs], x T
   ppo update     one student update over T x B transitions (GAE, epochs x minibatches)
   vae decode     decoding B latents into valid tasks (gacl's proposal), once per outer step
@@ -120,9 +120,9 @@ def main(argv=None) -> int:
             def body(c, i):
                 r = jax.vmap(lambda s, q: lidar.scan(s, q + 0.001 * i, env.config.lidar_range))(scenes, poses)
                 return c + r.sum(), None
-            return jax.lax.scan(body, 0.0, jnp.arange(2 * T, dtype=jnp.float32))[0]
+            return jax.lax.scan(body, 0.0, jnp.arange(T, dtype=jnp.float32))[0]
 
-        rows.append(measure("sensing (2 LiDAR scans per env step)", scans, scenes, poses, repeats=args.repeats))
+        rows.append(measure("sensing (LiDAR scans)", scans, scenes, poses, repeats=args.repeats))
 
     def policy(agent, obs, k):
         def body(c, k):
