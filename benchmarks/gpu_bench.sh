@@ -3,8 +3,8 @@
 # (the device tool's calls are often refused or taken back: short calls lose less). Run from the
 # repo root with the wheels in .whl (see benchmarks/RESULTS.md); results land in $OUT (or
 # ./bench_out). Limits are from H100/H200 compile times (GACL at 1024 envs: ~60 s per program).
-#   benchmarks/gpu_bench.sh sharded_n1 nav_variants       # about 5 minutes
-#   benchmarks/gpu_bench.sh                               # every stage, about 14 minutes
+#   benchmarks/gpu_bench.sh env_nav train_nav             # about 6 minutes
+#   benchmarks/gpu_bench.sh                               # every stage, about 25 minutes (several calls)
 # ppo_vs_brax.py (about 5 minutes at --outer-steps 100) is its own call.
 set -u
 . benchmarks/device_prelude.sh || exit 1
@@ -16,14 +16,17 @@ run_stage() {
     nav_variants) stage nav_variants 150 python3 benchmarks/env_throughput.py --env nav --batch 4096 16384 --steps 20 \
         --variant collision=mjx --variant collision=scene --json "$OUT/nav_variants.json" ;;
     env_quad) stage env_quad 150 python3 benchmarks/env_throughput.py --env quadruped --batch 1024 4096 16384 --steps 20 --brax-ant --json "$OUT/env_quad.json" ;;
-    sharded_n1) stage sharded_n1 170 python3 benchmarks/train_throughput.py --env nav --methods gacl --envs 1024 --outer-steps 1 --repeats 3 --devices 1 --compare-plain --json "$OUT/sharded_n1.json" ;;
+    sharded_n1) stage sharded_n1 240 python3 benchmarks/train_throughput.py --env nav --methods gacl --envs 1024 --outer-steps 1 --repeats 3 --devices 1 --compare-plain --json "$OUT/sharded_n1.json" ;;
     train_nav) stage train_nav 330 python3 benchmarks/train_throughput.py --env nav --methods base gacl --envs 128 1024 4096 --outer-steps 1 --repeats 2 --json "$OUT/train_nav.json" ;;
     train_nav_mjx) stage train_nav_mjx 330 python3 benchmarks/train_throughput.py --env nav --methods base gacl --envs 1024 4096 --outer-steps 1 --repeats 2 --set nav.collision=mjx --json "$OUT/train_nav_mjx.json" ;;
+    train_quad_fast) stage train_quad_fast 200 python3 benchmarks/train_throughput.py --env quadruped --methods gacl --envs 4096 --outer-steps 1 --repeats 2 \
+        --set quadruped.contacts=feet --set quadruped.solver_iterations=1 --set quadruped.ls_iterations=5 --json "$OUT/train_quad_fast.json" ;;
+    train_quad) stage train_quad 300 python3 benchmarks/train_throughput.py --env quadruped --methods gacl --envs 4096 --outer-steps 1 --repeats 2 --json "$OUT/train_quad.json" ;;
     cost_nav) stage cost_nav 150 python3 benchmarks/cost_split.py --env nav --envs 1024 --repeats 2 --json "$OUT/cost_nav.json" ;;
-    *) echo "unknown stage $1 (env_nav nav_variants quad_variants env_quad sharded_n1 train_nav train_nav_mjx cost_nav)"; return 2 ;;
+    *) echo "unknown stage $1 (env_nav nav_variants quad_variants env_quad sharded_n1 train_nav train_nav_mjx train_quad_fast train_quad cost_nav)"; return 2 ;;
   esac
 }
-for name in "${@:-env_nav nav_variants quad_variants env_quad sharded_n1 train_nav train_nav_mjx cost_nav}"; do
+for name in "${@:-env_nav nav_variants quad_variants env_quad sharded_n1 train_nav train_nav_mjx train_quad_fast train_quad cost_nav}"; do
   for s in $name; do run_stage "$s"; done
 done
 echo done
