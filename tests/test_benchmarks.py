@@ -104,22 +104,24 @@ def test_vae_quality_sweep(barn_npz, tmp_path, capsys):
         vq.parse_assignments(["betta=0.1"], many=True)
 
 
-def test_env_throughput_times_the_lidar_it_reports(tmp_path):
+def test_env_throughput_times_the_lidar_it_reports():
     """The nav row's LiDAR column times exactly the env's scans: the timed program's total equals
-    720-beam scans of the same cached scenes from the same jittered poses, done directly."""
+    720-beam scans of the same scenes from the same jittered poses, done directly."""
     bench = scripts.load("env_throughput", "benchmarks")
     env = gj.envs.make("nav")
     tasks = env.sample_target_tasks(jax.random.key(0), 2)
-    state = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.key(1), 2), tasks)
+    scenes, poses = jax.jit(jax.vmap(env.scene))(tasks.grid), tasks.start
     key = jax.random.key(2)
-    total = bench.lidar_rollout(env, 2)(state.info["scene"], state.data.qpos, key)
-    expected = 0.0
-    for k in jax.random.split(key, 2):
-        poses = state.data.qpos + jax.random.uniform(k, state.data.qpos.shape, minval=-0.05, maxval=0.05)
-        expected += sum(float(jnp.sum(lidar.scan(jax.tree.map(lambda x: x[b], state.info["scene"]), poses[b])))
-                        for b in range(2))
+    total = bench.lidar_rollout(env, 2)(scenes, poses, key)
+    scan = jax.jit(jax.vmap(lidar.scan))
+    expected = sum(float(jnp.sum(scan(scenes, poses + jax.random.uniform(k, poses.shape, minval=-0.05, maxval=0.05))))
+                   for k in jax.random.split(key, 2))
     np.testing.assert_allclose(float(total), expected, rtol=1e-5)
+
+
+@pytest.mark.slow
+def test_env_throughput_nav_row_has_the_lidar_column(tmp_path):
     out = tmp_path / "nav.json"
-    bench.main(["--env", "nav", "--batch", "2", "--steps", "1", "--json", str(out)])
+    scripts.load("env_throughput", "benchmarks").main(["--env", "nav", "--batch", "2", "--steps", "1", "--json", str(out)])
     (row,) = json.loads(out.read_text())["results"]
-    assert row["lidar_scans_per_s"] > 0 and row["env_steps_per_s"] > 0
+    assert row["lidar_scans_per_s"] > 0 and row["env_steps_per_s"] > 0 and row["physics_env_steps_per_s"] > 0
