@@ -163,6 +163,30 @@ def test_teacher_updates_every_horizon_steps_from_the_filled_buffer():
     assert float(metrics["value_loss"]) == 0.0  # a skipped update reports zeros
 
 
+def test_update_under_vmap_is_each_members_own():
+    """Under vmap (seeds) a batch whose buffers are full for one member and not for the other:
+    each member gets exactly what maybe_update gives it alone (updated, or untouched with zero
+    metrics)."""
+    ts = init()
+    for i in range(H - 1):
+        ts, *_ = step(ts, jax.random.key(i), ORIGIN, HALF, NONE_GROUNDED)
+    k_prop, k_obs = jax.random.split(jax.random.key(9))
+    proposal = T.propose(SHARED, ts, k_prop)
+    full = T.observe(SHARED, ts, proposal, -jnp.sum(proposal.z ** 2, -1), proposal.z, HALF, NONE_GROUNDED, k_obs)
+    assert int(full.buffer.index) == H and int(ts.buffer.index) == H - 1
+    pair = jax.tree.map(lambda a, b: jnp.stack([a, b]), full, ts)
+    keys = jax.random.split(jax.random.key(10), 2)
+    batched = jax.jit(jax.vmap(functools.partial(T.maybe_update, SHARED)))(pair, keys)
+    update = jax.jit(functools.partial(T.maybe_update, SHARED))
+    for b, member in enumerate((full, ts)):
+        alone = update(member, keys[b])
+        for x, y in zip(jax.tree.leaves(alone), jax.tree.leaves(jax.tree.map(lambda a: a[b], batched))):
+            np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-5, atol=1e-6)
+    assert np.asarray(batched[1]["updated"]).tolist() == [1.0, 0.0]
+    assert int(batched[0].agent.updates[0]) == int(full.agent.updates) + 1
+    assert int(batched[0].agent.updates[1]) == int(ts.agent.updates)
+
+
 def test_proposals_are_bounded_but_the_buffer_keeps_the_raw_sample():
     ts, proposal, _, _ = step(init(), jax.random.key(2), ORIGIN, HALF, NONE_GROUNDED)
     np.testing.assert_array_equal(proposal.z, np.clip(proposal.z_raw, -3.0, 3.0))

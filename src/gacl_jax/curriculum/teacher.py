@@ -380,7 +380,13 @@ def observe(cfg, ts: TeacherState, proposal: Proposal, regret: jax.Array, record
 def maybe_update(cfg, ts: TeacherState, key: jax.Array) -> tuple[TeacherState, dict]:
     """When the buffer holds H_T steps, one PPO update (GAE bootstrapped from the critic at
     ts.last_obs, the newest state) and an empty buffer; otherwise nothing. Returns (ts,
-    metrics): ppo.update's metrics (zeros when skipped) and `updated` (float32 [] 0/1)."""
+    metrics): ppo.update's metrics (zeros when skipped) and `updated` (float32 [] 0/1).
+
+    The update sits in a while loop that runs at most once, not in a cond: under vmap (seeds,
+    sweeps) a cond whose predicate is batched computes both branches, so every outer step would
+    pay the H_T-step update; the loop runs only when some batch member's buffer is full (the
+    members step in lockstep, so 1 in H_T steps). Its body reads the state through the loop's
+    carry, so XLA cannot hoist it out of the loop."""
     network = teacher_network(cfg, action_size(ts))
 
     def update(ts):
@@ -390,11 +396,13 @@ def maybe_update(cfg, ts: TeacherState, key: jax.Array) -> tuple[TeacherState, d
                                     policy_mask=policy_mask)
         return ts.replace(agent=agent, buffer=ts.buffer.replace(index=jnp.zeros((), jnp.int32))), metrics
 
-    def skip(ts):
-        return ts, jax.tree.map(lambda m: jnp.zeros(m.shape, m.dtype), jax.eval_shape(update, ts)[1])
+    def once(carry):
+        _, ts, _ = carry
+        return (jnp.bool_(False), *update(ts))
 
+    skipped = jax.tree.map(lambda m: jnp.zeros(m.shape, m.dtype), jax.eval_shape(update, ts)[1])
     full = ts.buffer.index == ts.buffer.grounded.shape[0]
-    ts, metrics = jax.lax.cond(full, update, skip, ts)
+    _, ts, metrics = jax.lax.while_loop(lambda carry: carry[0], once, (full, ts, skipped))
     return ts, {**metrics, "updated": full.astype(jnp.float32)}
 
 
