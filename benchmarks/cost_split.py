@@ -33,7 +33,7 @@ import jax.numpy as jnp
 import numpy as np
 
 sys.path.insert(0, __file__.rsplit("/", 1)[0])
-from env_throughput import per_task_models, physics_rollout, sample_tasks  # noqa: E402
+from env_throughput import lidar_rollout, per_task_models, physics_rollout, sample_tasks  # noqa: E402
 
 
 def _time(compiled, *args, repeats: int) -> float:
@@ -111,18 +111,8 @@ def main(argv=None) -> int:
 
     rows.append(measure("env step", env_steps, state, key, repeats=args.repeats))
     if args.env == "nav":
-        from gacl_jax.envs import lidar
-
-        scenes = jax.jit(jax.vmap(env.scene))(tasks.grid)
-        poses = state.data.qpos[:, :3]
-
-        def scans(scenes, poses):
-            def body(c, i):
-                r = jax.vmap(lambda s, q: lidar.scan(s, q + 0.001 * i, env.config.lidar_range))(scenes, poses)
-                return c + r.sum(), None
-            return jax.lax.scan(body, 0.0, jnp.arange(T, dtype=jnp.float32))[0]
-
-        rows.append(measure("sensing (LiDAR scans)", scans, scenes, poses, repeats=args.repeats))
+        rows.append(measure("sensing (LiDAR scans)", lidar_rollout(env, T), state.info["scene"], state.data.qpos, key,
+                            repeats=args.repeats))
 
     def policy(agent, obs, k):
         def body(c, k):

@@ -13,8 +13,9 @@ overrides of its config, one row per variant, in one process. The per-env physic
 only the model leaves that `model_for_task` changes (the heightfields). `--brax-ant` also times
 brax's MJX `ant` on a flat floor, the reference cost of a 3D legged model. For navigation a
 third column times the LiDAR alone (720-beam scans of the same cached scenes, "scans/s"), so
-that an env step splits into physics, LiDAR and the rest (observation, reward, auto-reset). Timings exclude
-compilation (reported apart); nothing here needs a GPU, but the numbers only mean something on one.
+that an env step splits into physics, LiDAR and the rest (observation, reward, auto-reset).
+Timings exclude compilation (reported apart); nothing here needs a GPU, but the numbers only
+mean something on one.
 """
 from __future__ import annotations
 

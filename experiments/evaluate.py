@@ -10,8 +10,8 @@ tasks: `--tasks N` held-out tasks of the deployment generator (reserved seed, di
 each run's reference set), or the maps of `--maps FILE.npz` (BARN format; navigation); for the
 quadruped, `--level L` (repeatable) evaluates on N generated corridors all at terrain difficulty
 level L in [0, 1] (0 = flat and open, 0.5 = the middle, 1 = the hardest), one table per level,
-instead of levels drawn from U(0, 1). Prints a markdown table per metric set: mean +- std over seeds, the 95 % bootstrap interval of the mean
-and the interquartile mean; `--json` writes every number, `--csv` one row per run and seed.
+instead of levels drawn from U(0, 1). Prints a markdown table per metric set: mean +- std over
+seeds, the 95 % bootstrap interval of the mean and the interquartile mean; `--json` writes every number, `--csv` one row per run and seed.
 """
 from __future__ import annotations
 
@@ -90,8 +90,6 @@ def main(argv=None) -> int:
     base_cfg = next(iter(loaded.values()))[0] if loaded else gj.Config.preset(env_name, "tiny")
     if args.level is not None and (args.maps or env_name != "quadruped"):
         raise SystemExit("--level: quadruped generated tasks only (not with --maps, not for navigation)")
-    if args.level is not None and not all(0.0 <= level <= 1.0 for level in args.level):
-        raise SystemExit(f"--level: each level must be in [0, 1], got {args.level}")
     key = jax.random.PRNGKey(args.seed)
     metrics = NAV_METRICS if env_name == "nav" else QUADRUPED_METRICS
     results, blocks = {}, []
@@ -101,7 +99,10 @@ def main(argv=None) -> int:
 
             tasks, source = load_reference(args.maps), args.maps
         else:
-            tasks = ev.held_out_tasks(base_cfg, args.tasks, level=level)
+            try:
+                tasks = ev.held_out_tasks(base_cfg, args.tasks, level=level)
+            except ValueError as e:  # a level outside [0, 1]
+                raise SystemExit(f"--{e}")
             source = f"held-out:{args.tasks}" + ("" if level is None else f"@level={level:g}")
         num_tasks = jax.tree.leaves(tasks)[0].shape[0]
         print(f"{env_name}: {num_tasks} tasks ({source})", flush=True)

@@ -15,8 +15,8 @@ heightfield. The triangulated surface then crosses half height exactly on the ce
 the nearest vertex boundary at or behind x = -5 (u = 2: x = -5.025). The robot's chassis is a
 horizontal capsule (0.42 x 0.31 m footprint) at the heightfield's half height, colliding with
 the heightfield only (with collision="mjx": MJX collides heightfields with spheres, capsules and
-boxes; the capsule costs 7 x 7 grid squares per check at u = 2). The LiDAR scans in the same plane, exactly against
-the half-height level set of the same triangulated heightfield (`gacl_jax.envs.lidar`), so what
+boxes; the capsule costs 7 x 7 grid squares per check at u = 2). The LiDAR scans in the same
+plane, exactly against the half-height level set of the same triangulated heightfield (`gacl_jax.envs.lidar`), so what
 it sees is what collides. Obstacle sides are steep (1 m rise over s), so the capsule touches them
 within 0.5 mm of where a vertical wall on the cell edge would be.
 
@@ -231,9 +231,10 @@ class NavEnv:
     def chassis_clearance(self, high: jax.Array, scene: lidar.Scene, pose: jax.Array) -> jax.Array:
         """float32 []: signed distance (m) of the chassis capsule at `pose` (x, y, yaw) from the
         obstacles of a map (`high`: its `hfield_high`; `scene`: its level set), negative when it
-        overlaps one: `collision="scene"`'s contact test. A capsule clear of every segment counts as inside when
-        the heightfield vertex nearest its centre is high (it is then at least a radius from
-        the boundary, where the nearest vertex, 0.053 m away at most, lies on its side)."""
+        overlaps one: `collision="scene"`'s contact test. A capsule clear of every segment counts
+        as inside when the heightfield vertex nearest its centre is high (it is then at least a
+        radius from the boundary, where the nearest vertex, 0.053 m away at most, lies on its
+        side)."""
         heading = jnp.stack([jnp.cos(pose[2]), jnp.sin(pose[2])]) * self._chassis_half_length
         outside = lidar.clearance(scene, pose[:2] - heading, pose[:2] + heading, self._chassis_radius)
         x0, y0 = self.layout.origin
