@@ -22,11 +22,13 @@ run_stage() {
     train_quad_fast) stage train_quad_fast 200 python3 benchmarks/train_throughput.py --env quadruped --methods gacl --envs 4096 --outer-steps 1 --repeats 2 \
         --set quadruped.contacts=feet --set quadruped.solver_iterations=1 --set quadruped.ls_iterations=5 --json "$OUT/train_quad_fast.json" ;;
     train_quad) stage train_quad 300 python3 benchmarks/train_throughput.py --env quadruped --methods gacl --envs 4096 --outer-steps 1 --repeats 2 --json "$OUT/train_quad.json" ;;
+    profile_nav128) stage profile_nav128 200 python3 benchmarks/train_throughput.py --env nav --methods base gacl --envs 128 --outer-steps 1 --repeats 1 \
+        --trace /tmp/traces --json "$OUT/profile_nav128.json" ;;  # traces stay on the machine (too big to come back)
     cost_nav) stage cost_nav 150 python3 benchmarks/cost_split.py --env nav --envs 1024 --repeats 2 --json "$OUT/cost_nav.json" ;;
-    *) echo "unknown stage $1 (env_nav nav_variants quad_variants env_quad sharded_n1 train_nav train_nav_mjx train_quad_fast train_quad cost_nav)"; return 2 ;;
+    *) echo "unknown stage $1 (env_nav nav_variants quad_variants env_quad sharded_n1 train_nav train_nav_mjx train_quad_fast train_quad profile_nav128 cost_nav)"; return 2 ;;
   esac
 }
-for name in "${@:-env_nav nav_variants quad_variants env_quad sharded_n1 train_nav train_nav_mjx train_quad_fast train_quad cost_nav}"; do
+for name in "${@:-env_nav nav_variants quad_variants env_quad sharded_n1 train_nav train_nav_mjx train_quad_fast train_quad profile_nav128 cost_nav}"; do
   for s in $name; do run_stage "$s"; done
 done
 echo done

@@ -5,6 +5,7 @@ all three updates) and of Base RL, against the number of parallel envs.
         --outer-steps 5 --json out.json
     python benchmarks/train_throughput.py --env nav --methods base --envs 128 --devices 1 --compare-plain
     python benchmarks/train_throughput.py --env nav --envs 4096 --set nav.collision=mjx
+    python benchmarks/train_throughput.py --env nav --methods base --envs 128 --trace traces
 
 `--devices N` times the sharded program (`Config.num_devices` = N: the envs split over N
 devices); `--compare-plain` also times the plain one-device program (num_devices None) in the
@@ -15,6 +16,8 @@ For each (method, num_envs): compile time of one chunk of `--outer-steps` outer 
 median wall time of `--repeats` further chunks (synchronised with block_until_ready), env steps
 per second counting every agent's steps (GACL: student + antagonist) and the student's alone,
 and the device's peak memory where the backend reports it. Prints a table; --json writes it.
+`--trace DIR` profiles one more chunk of each row and prints its device ops per outer step, how
+busy the device was and the costliest ops (`trace_summary.py`): the profile of a missed target.
 """
 from __future__ import annotations
 
@@ -26,10 +29,16 @@ import time
 
 import jax
 
+sys.path.insert(0, __file__.rsplit("/", 1)[0])
+import trace_summary  # noqa: E402
+
 
 def measure(env: str, method: str, num_envs: int, rollout_steps: int, outer_steps: int, repeats: int,
-            seeds: int, reference=None, num_devices: int | None = None, overrides: dict | None = None) -> dict:
-    """overrides: dotted config fields (as run.py's --set), e.g. {"nav.collision": "mjx"}."""
+            seeds: int, reference=None, num_devices: int | None = None, overrides: dict | None = None,
+            trace_dir: str | None = None) -> dict:
+    """overrides: dotted config fields (as run.py's --set), e.g. {"nav.collision": "mjx"}.
+    trace_dir: also run one more chunk under `jax.profiler.trace(trace_dir)` and add its
+    `trace_summary.summarise` (per outer step) as the row's "profile"."""
     import gacl_jax as gj
     from gacl_jax.experiment import over_seeds
 
@@ -53,6 +62,12 @@ def measure(env: str, method: str, num_envs: int, rollout_steps: int, outer_step
         jax.block_until_ready(state)
         times.append(time.perf_counter() - t0)
     wall = statistics.median(times)
+    profile = None
+    if trace_dir is not None:
+        with jax.profiler.trace(trace_dir):
+            state, metrics = run(state)
+            jax.block_until_ready(state)
+        profile = trace_summary.summarise(trace_summary.load_events(trace_dir), per=outer_steps)
     agents = 2 if train.curriculum.needs_antagonist else 1
     student_steps = seeds * num_envs * rollout_steps * outer_steps
     peak = None
@@ -65,7 +80,7 @@ def measure(env: str, method: str, num_envs: int, rollout_steps: int, outer_step
             "outer_steps_per_chunk": outer_steps, "build_s": build_s, "compile_s": compile_s - wall,
             "chunk_s_median": wall, "chunk_s_all": times, "sps_total": agents * student_steps / wall,
             "sps_student": student_steps / wall, "outer_steps_per_s": outer_steps / wall, "peak_gib": peak,
-            "device": str(jax.devices()[0].device_kind)}
+            "device": str(jax.devices()[0].device_kind), "profile": profile}
 
 
 def main(argv=None) -> int:
@@ -84,6 +99,9 @@ def main(argv=None) -> int:
                    help="with --devices: also time the plain program in the same process, and the ratio")
     p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
                    help="override a config field, dotted (repeatable), as in run.py: --set nav.collision=mjx")
+    p.add_argument("--trace", default=None, metavar="DIR",
+                   help="profile one more chunk per row into DIR/<method>_<envs>_<devices> and print where "
+                        "the device time goes (trace_summary.py)")
     p.add_argument("--json", default=None)
     args = p.parse_args(argv)
     import gacl_jax as gj
@@ -108,14 +126,17 @@ def main(argv=None) -> int:
     for method in args.methods:
         for n in args.envs:
             for num_devices in variants:
+                trace_dir = None if args.trace is None else f"{args.trace}/{method}_{n}_{num_devices or 'plain'}"
                 r = measure(args.env, method, n, args.rollout_steps, args.outer_steps, args.repeats, args.seeds,
-                            reference, num_devices, overrides)
+                            reference, num_devices, overrides, trace_dir)
                 rows.append(r)
                 peak = f"{r['peak_gib']:.2f}" if r["peak_gib"] is not None else "-"
                 devices = "plain" if num_devices is None else num_devices
                 print(f"{method:>8} {n:>7} {devices:>7} {args.seeds:>5} {r['compile_s']:>9.1f} "
                       f"{r['chunk_s_median']:>8.3f} {r['sps_total']:>12,.0f} {r['sps_student']:>12,.0f} {peak:>8}",
                       flush=True)
+                if r["profile"] is not None:
+                    print(trace_summary.format_summary(r["profile"], "outer step"), flush=True)
             if args.compare_plain:
                 plain, sharded = rows[-2], rows[-1]
                 sharded["vs_plain"] = sharded["chunk_s_median"] / plain["chunk_s_median"]

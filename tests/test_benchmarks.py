@@ -7,6 +7,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 import gacl_jax as gj
 import scripts
@@ -29,12 +31,16 @@ def test_train_throughput_rejects_bad_overrides_before_compiling(item, capsys):
 @pytest.mark.slow
 def test_train_throughput_times_the_one_device_mesh_beside_the_plain_program(tmp_path):
     """--devices 1 --compare-plain: one row of the plain program, one of the sharded one, in
-    that order, and the sharded row's chunk-time ratio to the plain one."""
+    that order, and the sharded row's chunk-time ratio to the plain one; --trace profiles each."""
     out = tmp_path / "rows.json"
     scripts.load("train_throughput", "benchmarks").main([
         "--env", "nav", "--methods", "base", "--envs", "4", "--rollout-steps", "4", "--outer-steps", "1",
-        "--repeats", "1", "--devices", "1", "--compare-plain", "--set", "nav.collision=scene", "--json", str(out)])
+        "--repeats", "1", "--devices", "1", "--compare-plain", "--set", "nav.collision=scene", "--json", str(out),
+        "--trace", str(tmp_path / "traces")])
     plain, sharded = json.loads(out.read_text())
+    for row in (plain, sharded):  # one traced chunk each, in its own folder
+        assert row["profile"]["ops_per_unit"] == row["profile"]["ops"] > 100
+    assert sorted(p.name for p in (tmp_path / "traces").iterdir()) == ["base_4_1", "base_4_plain"]
     assert plain["overrides"] == sharded["overrides"] == {"nav.collision": "scene"}
     assert (plain["num_devices"], sharded["num_devices"]) == (None, 1)
     assert sharded["vs_plain"] == pytest.approx(sharded["chunk_s_median"] / plain["chunk_s_median"])
@@ -125,3 +131,63 @@ def test_env_throughput_nav_row_has_the_lidar_column(tmp_path):
     scripts.load("env_throughput", "benchmarks").main(["--env", "nav", "--batch", "2", "--steps", "1", "--json", str(out)])
     (row,) = json.loads(out.read_text())["results"]
     assert row["lidar_scans_per_s"] > 0 and row["env_steps_per_s"] > 0 and row["physics_env_steps_per_s"] > 0
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.lists(st.tuples(st.integers(0, 60), st.integers(0, 20)), min_size=0, max_size=12))
+def test_trace_union_length_equals_a_brute_force_count(pairs):
+    """Integer intervals [s, s + d): the union's length is the number of unit cells covered."""
+    summary = scripts.load("trace_summary", "benchmarks")
+    intervals = [(float(s), float(s + d)) for s, d in pairs]
+    covered = {t for s, d in pairs for t in range(s, s + d)}
+    assert summary.union_length(intervals) == len(covered)
+
+
+def _gpu_like_trace():
+    """A GPU process with two streams (a kernel on each overlapping by 2 us, a device-to-host
+    copy) and a derived "XLA Ops" line that repeats the kernels; a host thread with a wrapper."""
+    meta = [{"ph": "M", "name": "process_name", "pid": 1, "args": {"name": "/device:GPU:0"}},
+            {"ph": "M", "name": "process_name", "pid": 2, "args": {"name": "/host:CPU"}},
+            {"ph": "M", "name": "thread_name", "pid": 1, "tid": 10, "args": {"name": "Stream #14(Compute)"}},
+            {"ph": "M", "name": "thread_name", "pid": 1, "tid": 11, "args": {"name": "Stream #15(MemcpyD2H)"}},
+            {"ph": "M", "name": "thread_name", "pid": 1, "tid": 12, "args": {"name": "XLA Ops"}},
+            {"ph": "M", "name": "thread_name", "pid": 2, "tid": 20, "args": {"name": "python"}}]
+    x = lambda pid, tid, name, ts, dur: {"ph": "X", "pid": pid, "tid": tid, "name": name, "ts": ts, "dur": dur}
+    ops = [x(1, 10, "loop_add_fusion_3", 100, 10), x(1, 10, "loop_add_fusion_4", 110, 5), x(1, 10, "gemm.7", 130, 20),
+           x(1, 11, "MemcpyDtoH", 148, 4), x(1, 12, "fusion", 100, 10), x(1, 12, "gemm", 130, 20),
+           x(2, 20, "PjitFunction", 0, 500)]
+    return meta + ops
+
+
+def test_trace_summary_counts_stream_ops_once_and_their_busy_union():
+    summary = scripts.load("trace_summary", "benchmarks")
+    s = summary.summarise(_gpu_like_trace(), per=2)
+    assert s["devices"] == ["/device:GPU:0"] and s["ops"] == 4 and s["ops_per_unit"] == 2
+    # kernels cover [100, 115) and [130, 150); the copy [148, 152) adds 2 us: 37 us of a 52 us span
+    assert s["busy_s"] == pytest.approx(37e-6) and s["span_s"] == pytest.approx(52e-6)
+    assert s["busy_share"] == pytest.approx(37 / 52) and s["host_syncs"] == 1
+    assert [(t["op"], t["count"]) for t in s["top"]] == [("gemm", 1), ("loop_add_fusion", 2), ("MemcpyDtoH", 1)]
+
+
+def test_trace_summary_keeps_only_leaf_events_of_a_thread():
+    summary = scripts.load("trace_summary", "benchmarks")
+    evs = [{"ts": 0, "dur": 100, "name": "while"}, {"ts": 10, "dur": 5, "name": "a"},
+           {"ts": 20, "dur": 50, "name": "inner_while"}, {"ts": 30, "dur": 5, "name": "b"},
+           {"ts": 100, "dur": 5, "name": "c"}]
+    assert [e["name"] for e in summary.leaves(evs)] == ["a", "b", "c"]
+
+
+def test_trace_summary_reads_a_cpu_profile_of_a_jitted_loop(tmp_path):
+    """The CPU backend has no device process: its XLA executor threads stand in; a 20-step loop
+    of one matmul shows at least 20 dot ops."""
+    summary = scripts.load("trace_summary", "benchmarks")
+    f = jax.jit(lambda x: jax.lax.fori_loop(0, 20, lambda i, y: jnp.tanh(y @ y), x))
+    x = jnp.ones((32, 32)) * 0.01
+    f(x).block_until_ready()
+    with jax.profiler.trace(str(tmp_path)):
+        f(x).block_until_ready()
+    s = summary.summarise(summary.load_events(tmp_path))
+    dots = sum(t["count"] for t in s["top"] if "dot" in t["op"] or "fusion" in t["op"])
+    assert s["ops"] >= 20 and dots >= 20 and 0 < s["busy_s"] <= s["span_s"] * len(s["devices"])
+    with pytest.raises(FileNotFoundError, match="trace.json.gz"):
+        summary.load_events(tmp_path / "nothing")
