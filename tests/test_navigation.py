@@ -2,6 +2,7 @@
 
 Every test runs the same jitted, vmapped reset / step on batches of B tasks (one compile each).
 """
+import functools
 import os
 import subprocess
 import sys
@@ -452,3 +453,32 @@ def test_frame_stack_keeps_the_newest_frame_first():
         state = step(state, jnp.array([1.0, 0.0]))
         frames.insert(0, state.obs[:navigation.FRAME_SIZE])
     np.testing.assert_allclose(state.obs, jnp.concatenate(frames[:3]))
+
+
+def _while_loops(jaxpr) -> int:
+    """`while` primitives in a jaxpr, nested ones included."""
+    count = 0
+    for eqn in jaxpr.eqns:
+        count += eqn.primitive.name == "while"
+        for value in eqn.params.values():
+            for sub in value if isinstance(value, (tuple, list)) else (value,):
+                inner = getattr(sub, "jaxpr", sub)  # a ClosedJaxpr or a Jaxpr
+                if hasattr(inner, "eqns"):
+                    count += _while_loops(inner)
+    return count
+
+
+def test_substep_runs_the_constraint_solver_only_where_there_are_constraint_rows(nav, mjx_collision_env):
+    """collision="scene" leaves MJX no contacts, so a substep has no solver (its Newton and line
+    search loops, as `mjx.forward` skips them), and qacc is the unconstrained one; with MJX's
+    contacts the solver runs."""
+    for env, solver_loops in ((nav[0], 0), (mjx_collision_env[0], 1)):
+        task = make_task(walls_only(), straight_path())
+        state = env.reset(jax.random.key(0), task)
+        model = env.model_for_task(task)
+        data = state.data.replace(ctrl=jnp.array([1.0, 0.5, 0.3]))
+        jaxpr = jax.make_jaxpr(functools.partial(navigation._advance, model))(data).jaxpr
+        assert (_while_loops(jaxpr) > 0) == bool(solver_loops), env.config.collision
+        if not solver_loops:
+            out = navigation._advance(model, data)
+            np.testing.assert_array_equal(out.qacc, out.qacc_smooth)

@@ -485,13 +485,26 @@ def _build_model(layout: _Layout, timestep: float) -> mujoco.MjModel:
 
 def _advance(model: mjx.Model, data):
     """One physics substep: mjx.step's stages, with the position stage (kinematics, collision)
-    moved to the end so that the returned data's contacts belong to its pose."""
+    moved to the end so that the returned data's contacts belong to its pose. As in
+    `mjx.forward`, a model without constraint rows (collision="scene": no contacts) skips the
+    constraint solver: `mjx.solve` would still run its Newton iterations and line search on
+    zero rows (2.7x the XLA ops of a plain `mjx.step` per substep, measured on the CPU)."""
     data = mjx.fwd_velocity(model, data)
     data = mjx.fwd_actuation(model, data)
     data = mjx.fwd_acceleration(model, data)
-    data = mjx.solve(model, data)
+    if _constraint_rows(data) == 0:
+        data = data.replace(qacc=data.qacc_smooth)
+    else:
+        data = mjx.solve(model, data)
     data = mjx.euler(model, data)
     return mjx.fwd_position(model, data)
+
+
+def _constraint_rows(data) -> int:
+    """Rows of the constraint Jacobian, a static shape (`Data._impl.efc_J` in newer MJX)."""
+    impl = getattr(data, "_impl", None)
+    efc_j = impl.efc_J if impl is not None and hasattr(impl, "efc_J") else data.efc_J
+    return int(efc_j.shape[0])
 
 
 def _contact(data):
