@@ -11,7 +11,8 @@ each run's reference set), or the maps of `--maps FILE.npz` (BARN format; naviga
 quadruped, `--level L` (repeatable) evaluates on N generated corridors all at terrain difficulty
 level L in [0, 1] (0 = flat and open, 0.5 = the middle, 1 = the hardest), one table per level,
 instead of levels drawn from U(0, 1). Prints a markdown table per metric set: mean +- std over
-seeds, the 95 % bootstrap interval of the mean and the interquartile mean; `--json` writes every number, `--csv` one row per run and seed.
+seeds, the 95 % bootstrap interval of the mean and the interquartile mean; `--json` writes every
+number, `--csv` one row per run and seed.
 """
 from __future__ import annotations
 

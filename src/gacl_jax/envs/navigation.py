@@ -16,8 +16,8 @@ the nearest vertex boundary at or behind x = -5 (u = 2: x = -5.025). The robot's
 horizontal capsule (0.42 x 0.31 m footprint) at the heightfield's half height, colliding with
 the heightfield only (with collision="mjx": MJX collides heightfields with spheres, capsules and
 boxes; the capsule costs 7 x 7 grid squares per check at u = 2). The LiDAR scans in the same
-plane, exactly against the half-height level set of the same triangulated heightfield (`gacl_jax.envs.lidar`), so what
-it sees is what collides. Obstacle sides are steep (1 m rise over s), so the capsule touches them
+plane, exactly against the half-height level set of the same triangulated heightfield
+(`gacl_jax.envs.lidar`), so what it sees is what collides. Obstacle sides are steep (1 m rise over s), so the capsule touches them
 within 0.5 mm of where a vertical wall on the cell edge would be.
 
 Dynamics: planar joints (slide x, slide y, hinge yaw) with velocity actuators; a command
@@ -501,16 +501,19 @@ def _advance(model: mjx.Model, data):
 
 
 def _constraint_rows(data) -> int:
-    """Rows of the constraint Jacobian, a static shape (`Data._impl.efc_J` in newer MJX)."""
-    impl = getattr(data, "_impl", None)
-    efc_j = impl.efc_J if impl is not None and hasattr(impl, "efc_J") else data.efc_J
-    return int(efc_j.shape[0])
+    """Rows of the constraint Jacobian (a static shape)."""
+    return int(_data_field(data, "efc_J").shape[0])
 
 
 def _contact(data):
-    """The MJX contact struct (`Data._impl.contact` in newer MJX, `Data.contact` before)."""
+    """The MJX contact struct."""
+    return _data_field(data, "contact")
+
+
+def _data_field(data, name: str):
+    """A field of MJX's Data that newer MJX keeps in `Data._impl` (older: on Data itself)."""
     impl = getattr(data, "_impl", None)
-    return impl.contact if impl is not None and hasattr(impl, "contact") else data.contact
+    return getattr(impl, name) if impl is not None and hasattr(impl, name) else getattr(data, name)
 
 
 def _fresh_metrics(dropped: jax.Array, progress: jax.Array) -> dict:
