@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 import gacl_jax as gj
+from gacl_jax.agents import ppo
 from gacl_jax.config import METHODS
 
 # Metrics that are NaN by design when a step has no slot of that kind (e.g. no grounded slot).
@@ -93,6 +94,32 @@ def test_chunks_equal_one_scan(gacl_run):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     for k in ("regret", "student/value_loss", "difficulty"):
         np.testing.assert_array_equal(np.concatenate([np.asarray(c[k]) for c in chunks]), np.asarray(whole.metrics[k]))
+
+
+def test_student_and_antagonist_learn_as_each_would_alone(gacl_run):
+    """The two agents' rollouts and updates run side by side through one vmap; each must end
+    where ppo.rollout and ppo.update on that agent alone take it, from the outer step's own
+    tasks, first states and keys (to float tolerance: batching reorders reductions)."""
+    cfg, train, _, _ = gacl_run
+    state = jax.jit(train.init)(jax.random.PRNGKey(4))
+    after, _ = jax.jit(lambda s: train.run(s, 1))(state)
+
+    @jax.jit
+    def alone(state):
+        _, k_prop, k_reset, k_roll_s, k_roll_a, k_upd_s, k_upd_a, _ = jax.random.split(state.key, 8)
+        tasks, _ = train.curriculum.propose(state.curriculum, k_prop)
+        first = jax.vmap(train.env.reset)(jax.random.split(k_reset, cfg.num_envs), tasks)
+        out = []
+        for agent, k_roll, k_upd in ((state.student, k_roll_s, k_upd_s), (state.antagonist, k_roll_a, k_upd_a)):
+            _, tr, last = ppo.rollout(cfg.student, train.network, agent, train.env, first, k_roll, cfg.rollout_steps)
+            out.append(ppo.update(cfg.student, train.network, agent, tr, last, k_upd)[0])
+        return out
+
+    student, antagonist = alone(state)
+    assert not np.allclose(jax.tree.leaves(student.params)[0], jax.tree.leaves(antagonist.params)[0])
+    for name, want, got in (("student", student, after.student), ("antagonist", antagonist, after.antagonist)):
+        for a, b in zip(jax.tree.leaves(want), jax.tree.leaves(got)):
+            np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=1e-4, atol=1e-6, err_msg=name)
 
 
 def test_typed_and_raw_keys_agree(gacl_run):

@@ -7,7 +7,8 @@ One outer step ("epoch" in the paper), for S = `cfg.num_envs` task slots (one en
                                              draw reference or generated tasks)
     env states <- env.reset(tasks)
     student    <- T = cfg.rollout_steps env steps with auto-reset to the same task, then PPO
-    antagonist <- the same T steps on the same tasks, then PPO  (methods with a teacher)
+    antagonist <- the same T steps on the same tasks, then PPO  (methods with one; side by side
+                                             with the student's, through one vmap)
     regret     <- how much better the better agent does than the other (curriculum/regret.py)
     teacher    <- curriculum.observe: transition (state, latent, regret, next state) into its
                   buffer; a PPO update every H_T outer steps
@@ -88,6 +89,11 @@ def raw_key(key: jax.Array) -> jax.Array:
     if jnp.issubdtype(key.dtype, jax.dtypes.prng_key):
         return jax.random.key_data(key)
     return key
+
+
+def _index(tree: Any, i: int) -> Any:
+    """Entry i of every leaf's leading axis (one agent of a stacked pair)."""
+    return jax.tree.map(lambda x: x[i], tree)
 
 
 def episodes_of(transitions: ppo.Transition) -> dict:
@@ -265,33 +271,40 @@ def make_train(cfg: Config, reference: Any = None, vae_params: Any = None, verbo
         slot_mask = getattr(proposal, "student_mask", None)
         policy_mask = None if slot_mask is None else jnp.broadcast_to(slot_mask, (num_steps, num_slots))
 
-        # every outer step starts fresh episodes, so a recurrent agent's hidden state starts at
-        # zeros (ppo.rollout carries it through the window and resets it at each done)
-        _, tr_s, last_s = ppo.rollout(student_cfg, network, ts.student, env, first, k_roll_s, num_steps)
-        tr_s, last_s = shard_envs(mesh, tr_s, env_axis=1), shard_envs(mesh, last_s)
-        ep_s = episodes_of(tr_s)
-        scores_s = regret.agent_scores(tr_s, last_s, student_cfg.gamma, student_cfg.gae_lambda)
-        student, m_s = ppo.update(student_cfg, network, ts.student, tr_s, last_s, k_upd_s, policy_mask=policy_mask,
+        def learn(agent, key_roll, key_update):
+            """One agent's T steps on the outer step's tasks, its regret scores and PPO update.
+            Every outer step starts fresh episodes, so a recurrent agent's hidden state starts at
+            zeros (ppo.rollout carries it through the window and resets it at each done)."""
+            _, tr, last = ppo.rollout(student_cfg, network, agent, env, first, key_roll, num_steps)
+            tr, last = shard_envs(mesh, tr, env_axis=1), shard_envs(mesh, last)
+            scores = regret.agent_scores(tr, last, student_cfg.gamma, student_cfg.gae_lambda)
+            agent, m = ppo.update(student_cfg, network, agent, tr, last, key_update, policy_mask=policy_mask,
                                   shard_minibatches=shard_minibatches)
+            return agent, m, episodes_of(tr), scores, tr.reward
+
+        # The student and the antagonist (methods with one) learn side by side through one vmap:
+        # one rollout of [2, S] envs instead of two of [S] in sequence, so at the paper's 128 envs,
+        # where each env step is bound by kernel latency rather than work, the antagonist costs
+        # little; the arithmetic is each agent's own.
+        agents = [ts.student] + ([ts.antagonist] if curriculum.needs_antagonist else [])
+        stacked = jax.tree.map(lambda *xs: jnp.stack(xs), *agents)
+        learned, m_agents, episodes, scores, rewards = jax.vmap(learn)(
+            stacked, jnp.stack([k_roll_s, k_roll_a][:len(agents)]), jnp.stack([k_upd_s, k_upd_a][:len(agents)]))
+        student, m_s, ep_s, scores_s = (_index(x, 0) for x in (learned, m_agents, episodes, scores))
         metrics = episode_means(ep_s, "student")
         metrics.update({f"student/{k}": v for k, v in m_s.items()})
         nonfinite = jnp.maximum(ts.nonfinite, m_s["nonfinite"])
 
         antagonist, scores_a = ts.antagonist, scores_s
         if curriculum.needs_antagonist:
-            _, tr_a, last_a = ppo.rollout(student_cfg, network, ts.antagonist, env, first, k_roll_a, num_steps)
-            tr_a, last_a = shard_envs(mesh, tr_a, env_axis=1), shard_envs(mesh, last_a)
-            ep_a = episodes_of(tr_a)
-            scores_a = regret.agent_scores(tr_a, last_a, student_cfg.gamma, student_cfg.gae_lambda)
-            antagonist, m_a = ppo.update(student_cfg, network, ts.antagonist, tr_a, last_a, k_upd_a,
-                                          policy_mask=policy_mask, shard_minibatches=shard_minibatches)
+            antagonist, m_a, ep_a, scores_a = (_index(x, 1) for x in (learned, m_agents, episodes, scores))
             metrics.update(episode_means(ep_a, "antagonist"))
             metrics.update({f"antagonist/{k}": v for k, v in m_a.items()})
             nonfinite = jnp.maximum(nonfinite, m_a["nonfinite"])
 
         low, high = jax.vmap(env.return_range)(tasks)
         results = methods.Results(student=scores_s, antagonist=scores_a,
-                                  student_return_norm=normalised_return(ep_s, tr_s.reward, low, high))
+                                  student_return_norm=normalised_return(ep_s, rewards[0], low, high))
         cstate, m_c = curriculum.observe(ts.curriculum, proposal, results, k_obs)
         metrics.update(m_c)
         nonfinite = jnp.maximum(nonfinite, m_c.get("teacher/nonfinite", jnp.float32(0.0)))
