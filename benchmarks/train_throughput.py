@@ -9,13 +9,15 @@ all three updates) and of Base RL, against the number of parallel envs.
 
 `--devices N` times the sharded program (`Config.num_devices` = N: the envs split over N
 devices); `--compare-plain` also times the plain one-device program (num_devices None) in the
-same process, before it, and prints the sharded / plain ratio of chunk times (the peak memory
-is the process's peak so far, so only the first row's is its own).
+same process, before it, and prints the sharded / plain ratio of chunk times.
 
 For each (method, num_envs): compile time of one chunk of `--outer-steps` outer steps, then the
 median wall time of `--repeats` further chunks (synchronised with block_until_ready), env steps
 per second counting every agent's steps (GACL: student + antagonist) and the student's alone,
-and the device's peak memory where the backend reports it. Prints a table; --json writes it.
+the memory the chunk's program needs (XLA's memory analysis: arguments + outputs + temporaries
+- donated; its own, whatever ran before) and the device's peak so far where the backend reports
+it. Compile time is the chunk's ahead-of-time compile; a warm-up chunk runs before the timings.
+Prints a table; --json writes it.
 `--trace DIR` profiles one more chunk of each row and prints its device ops per outer step, how
 busy the device was and the costliest ops (`trace_summary.py`): the profile of a missed target.
 """
@@ -31,6 +33,18 @@ import jax
 
 sys.path.insert(0, __file__.rsplit("/", 1)[0])
 import trace_summary  # noqa: E402
+
+
+def program_memory_gib(compiled) -> float | None:
+    """The device memory one compiled program needs (XLA's memory analysis: its arguments,
+    outputs and temporaries, less the donated buffers its outputs reuse), in GiB; None where the
+    backend reports none. Unlike the process's peak, each row's own, whatever ran before it."""
+    stats = compiled.memory_analysis()
+    if stats is None:
+        return None
+    total = (stats.argument_size_in_bytes + stats.output_size_in_bytes + stats.temp_size_in_bytes
+             - stats.alias_size_in_bytes)
+    return total / 2**30
 
 
 def measure(env: str, method: str, num_envs: int, rollout_steps: int, outer_steps: int, repeats: int,
@@ -50,11 +64,12 @@ def measure(env: str, method: str, num_envs: int, rollout_steps: int, outer_step
     build_s = time.perf_counter() - t0
     keys = jax.random.split(jax.random.PRNGKey(0), seeds)
     state = jax.jit(over_seeds(train.init, seeds))(keys)
-    run = jax.jit(over_seeds(lambda s: train.run(s, outer_steps), seeds), donate_argnums=0)
     t0 = time.perf_counter()
-    state, metrics = run(state)
-    jax.block_until_ready(state)
+    run = jax.jit(over_seeds(lambda s: train.run(s, outer_steps), seeds), donate_argnums=0).lower(state).compile()
     compile_s = time.perf_counter() - t0
+    program_gib = program_memory_gib(run)
+    state, metrics = run(state)  # warm-up: first-run allocations and autotuning stay out of the timings
+    jax.block_until_ready(state)
     times = []
     for _ in range(repeats):
         t0 = time.perf_counter()
@@ -77,9 +92,10 @@ def measure(env: str, method: str, num_envs: int, rollout_steps: int, outer_step
     return {"env": env, "method": method, "num_envs": num_envs, "num_devices": num_devices, "seeds": seeds,
             "overrides": overrides or {},
             "rollout_steps": rollout_steps,
-            "outer_steps_per_chunk": outer_steps, "build_s": build_s, "compile_s": compile_s - wall,
+            "outer_steps_per_chunk": outer_steps, "build_s": build_s, "compile_s": compile_s,
             "chunk_s_median": wall, "chunk_s_all": times, "sps_total": agents * student_steps / wall,
             "sps_student": student_steps / wall, "outer_steps_per_s": outer_steps / wall, "peak_gib": peak,
+            "program_gib": program_gib,
             "device": str(jax.devices()[0].device_kind), "profile": profile}
 
 
@@ -122,7 +138,7 @@ def main(argv=None) -> int:
         reference = load_reference(args.reference)
     rows = []
     print(f"{'method':>8} {'envs':>7} {'devices':>7} {'seeds':>5} {'compile s':>9} {'chunk s':>8} {'SPS total':>12} "
-          f"{'SPS student':>12} {'peak GiB':>8}", flush=True)
+          f"{'SPS student':>12} {'prog GiB':>8} {'peak GiB':>8}", flush=True)
     for method in args.methods:
         for n in args.envs:
             for num_devices in variants:
@@ -130,11 +146,11 @@ def main(argv=None) -> int:
                 r = measure(args.env, method, n, args.rollout_steps, args.outer_steps, args.repeats, args.seeds,
                             reference, num_devices, overrides, trace_dir)
                 rows.append(r)
-                peak = f"{r['peak_gib']:.2f}" if r["peak_gib"] is not None else "-"
+                peak, program = (f"{r[k]:.2f}" if r[k] is not None else "-" for k in ("peak_gib", "program_gib"))
                 devices = "plain" if num_devices is None else num_devices
                 print(f"{method:>8} {n:>7} {devices:>7} {args.seeds:>5} {r['compile_s']:>9.1f} "
-                      f"{r['chunk_s_median']:>8.3f} {r['sps_total']:>12,.0f} {r['sps_student']:>12,.0f} {peak:>8}",
-                      flush=True)
+                      f"{r['chunk_s_median']:>8.3f} {r['sps_total']:>12,.0f} {r['sps_student']:>12,.0f} "
+                      f"{program:>8} {peak:>8}", flush=True)
                 if r["profile"] is not None:
                     print(trace_summary.format_summary(r["profile"], "outer step"), flush=True)
             if args.compare_plain:

@@ -48,6 +48,27 @@ def test_train_throughput_times_the_one_device_mesh_beside_the_plain_program(tmp
 
 
 @pytest.mark.slow
+def test_train_throughput_program_memory_is_each_rows_own_and_grows_with_seeds():
+    """program_gib (XLA's memory analysis of the chunk) holds at least the train state it is
+    given, and two seeds need more than one. (Not at most twice: on the CPU at this size the
+    vmapped program keeps about one more copy of each seed's train state as temporaries than
+    the one-seed program, which updates it in place: 2.7 MiB temporaries for one seed, 15.1
+    for two, 30.2 for four.)"""
+    import gacl_jax as gj
+    from gacl_jax.experiment import over_seeds
+
+    bench = scripts.load("train_throughput", "benchmarks")
+    rows = [bench.measure("nav", "base", 4, 4, 1, 1, seeds) for seeds in (2, 1)]  # the larger first
+    for row, seeds in zip(rows, (2, 1)):
+        cfg = gj.Config.preset("nav", "paper", method="base", num_envs=4, rollout_steps=4)
+        train = gj.make_train(cfg)
+        state = jax.eval_shape(over_seeds(train.init, seeds), jax.random.split(jax.random.PRNGKey(0), seeds))
+        state_gib = sum(x.size * x.dtype.itemsize for x in jax.tree.leaves(state)) / 2**30
+        assert row["program_gib"] >= state_gib, (row["program_gib"], state_gib)
+    assert rows[1]["program_gib"] < rows[0]["program_gib"]
+
+
+@pytest.mark.slow
 def test_ppo_vs_brax_runs_both_trainers_on_the_same_batch(tmp_path):
     """Both sides evaluated at the same env-step counts; the target return is reached by both."""
     out = tmp_path / "side_by_side.json"
