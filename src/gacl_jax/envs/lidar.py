@@ -35,6 +35,13 @@ DEFAULT_RANGE = 5.0  # metres
 # two segments (a corner) cannot slip between them by rounding.
 ENDPOINT_SLACK = 1e-5
 SEGMENT_CHUNK = 128  # segments per step of the scan's running minimum
+# Chunks that every scan takes as a fixed-length lax.scan before its while loop (512 segments:
+# above every real map's 435 and the generator's 487 of 1250 maps). On a GPU each iteration of
+# a data-dependent while loop copies its predicate to the host, a sync that drains the stream;
+# under vmap the loop runs as many chunks as the batch's most cluttered scene needs, which at
+# >= 128 generated maps is 4 anyway. So the first HEAD_CHUNKS cost no sync and no extra work,
+# and only a scene beyond them pays for its further chunks.
+HEAD_CHUNKS = 4
 
 
 # Segment kinds: the level set of a binary heightfield under MuJoCo's triangulation only has
@@ -201,12 +208,13 @@ def scan(scene: Scene, pose: jax.Array, max_range: float = DEFAULT_RANGE) -> jax
     coordinate) / (the direction's normal coordinate), with the reciprocals computed per beam
     and kind, so a beam-segment pair costs a few selects, a multiply, a fused multiply-add and
     compares (no division, no gather). Segments are taken SEGMENT_CHUNK at a time with a
-    running minimum, which keeps the intermediate at [NUM_BEAMS, SEGMENT_CHUNK]; the loop stops
-    after the last chunk that holds a valid segment (a `lax.while_loop`, so a batch under vmap
-    runs as many chunks as its most cluttered scene needs, not the whole budget: real maps use
-    77-435 of the default 768). Every valid row is scanned wherever it sits; the saving comes
-    from the valid rows coming first, as `hfield_cross_section` (and the nav env's union of the
-    fixed corridor with it) gives them.
+    running minimum, which keeps the intermediate at [NUM_BEAMS, SEGMENT_CHUNK]: the first
+    HEAD_CHUNKS always (a fixed-length scan), the rest in a `lax.while_loop` that stops after
+    the last chunk holding a valid segment (a batch under vmap runs as many as its most
+    cluttered scene needs, not the whole budget: real maps use 77-435 of the default 768).
+    Every valid row is scanned wherever it sits; the saving comes from the valid rows coming
+    first, as `hfield_cross_section` (and the nav env's union of the fixed corridor with it)
+    gives them.
     """
     chex.assert_shape(pose, (3,))
     pose = jnp.asarray(pose, jnp.float32)
@@ -240,6 +248,9 @@ def scan(scene: Scene, pose: jax.Array, max_range: float = DEFAULT_RANGE) -> jax
         best, _ = nearest(best, tuple(c[i] for c in chunks))
         return i + 1, best
 
-    _, best = jax.lax.while_loop(lambda carry: carry[0] < needed, body,
-                                 (jnp.int32(0), jnp.full(NUM_BEAMS, jnp.inf, jnp.float32)))
+    head = min(HEAD_CHUNKS, chunks[0].shape[0])  # static bounds: a fixed-length loop
+    _, best = jax.lax.fori_loop(0, head, lambda _, carry: body(carry),
+                                (jnp.int32(0), jnp.full(NUM_BEAMS, jnp.inf, jnp.float32)))
+    if head < chunks[0].shape[0]:
+        _, best = jax.lax.while_loop(lambda carry: carry[0] < needed, body, (jnp.int32(head), best))
     return jnp.minimum(best, jnp.float32(max_range)).astype(jnp.float32)
