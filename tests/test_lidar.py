@@ -167,6 +167,24 @@ def test_scan_reads_every_valid_row_wherever_it_sits(world, which, seed):
     np.testing.assert_array_equal(np.asarray(scan(shuffled, pose)), np.asarray(scan(scene, pose)))
 
 
+def _while_loops(scene) -> int:
+    jaxpr = jax.make_jaxpr(lidar.scan)(scene, jnp.zeros(3))
+    return str(jaxpr).count("while[")
+
+
+def test_the_scans_first_chunks_need_no_data_dependent_loop(world):
+    """The first HEAD_CHUNKS chunks run as a fixed-length loop (no host sync per iteration on a
+    GPU); only a budget beyond them adds the early-exit while loop, and both give the same ranges."""
+    scene = jax.tree.map(lambda a: a[0], world[1])
+    head = lidar.HEAD_CHUNKS * lidar.SEGMENT_CHUNK
+    assert scene.kind.shape[0] > head, "the default budget must exceed the head for this test"
+    within = scene.replace(**{f: getattr(scene, f)[:head] for f in ("kind", "offset", "lo", "hi", "valid")})
+    assert int(scene.valid[head:].sum()) == 0
+    assert _while_loops(within) == 0 and _while_loops(scene) == 1
+    pose = jnp.array([1.0, 2.0, 0.3])
+    np.testing.assert_array_equal(np.asarray(lidar.scan(within, pose)), np.asarray(lidar.scan(scene, pose)))
+
+
 def segment_distance_reference(p0, p1, q0, q1):
     """float64 brute force: the minimum over a dense sampling of p0-p1 of the exact point-to-
     segment distance to q0-q1 (distance to a segment is convex along a line, so golden-section
