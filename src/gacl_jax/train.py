@@ -285,7 +285,8 @@ def make_train(cfg: Config, reference: Any = None, vae_params: Any = None, verbo
         # The student and the antagonist (methods with one) learn side by side through one vmap:
         # one rollout of [2, S] envs instead of two of [S] in sequence, so at the paper's 128 envs,
         # where each env step is bound by kernel latency rather than work, the antagonist costs
-        # little; the arithmetic is each agent's own.
+        # little; the arithmetic is each agent's own. The price is memory: both rollouts are held
+        # at once (nav observations at 4096 envs, T = 256: 3 GiB per agent).
         agents = [ts.student] + ([ts.antagonist] if curriculum.needs_antagonist else [])
         stacked = jax.tree.map(lambda *xs: jnp.stack(xs), *agents)
         learned, m_agents, episodes, scores, rewards = jax.vmap(learn)(
