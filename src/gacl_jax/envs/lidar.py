@@ -35,12 +35,13 @@ DEFAULT_RANGE = 5.0  # metres
 # two segments (a corner) cannot slip between them by rounding.
 ENDPOINT_SLACK = 1e-5
 SEGMENT_CHUNK = 128  # segments per step of the scan's running minimum
-# Chunks that every scan takes as a fixed-length lax.scan before its while loop (512 segments:
+# Chunks that every scan takes as a fixed-length loop before its while loop (512 segments:
 # above every real map's 435 and the generator's 487 of 1250 maps). On a GPU each iteration of
 # a data-dependent while loop copies its predicate to the host, a sync that drains the stream;
 # under vmap the loop runs as many chunks as the batch's most cluttered scene needs, which at
-# >= 128 generated maps is 4 anyway. So the first HEAD_CHUNKS cost no sync and no extra work,
-# and only a scene beyond them pays for its further chunks.
+# >= 128 generated maps is 4 anyway. So the first HEAD_CHUNKS cost no sync and, for such a
+# batch, no extra work; a lone sparse scene (1-3 chunks of valid rows) now scans 4, and only a
+# scene beyond them pays for its further chunks.
 HEAD_CHUNKS = 4
 
 
