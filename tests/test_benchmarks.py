@@ -59,9 +59,8 @@ def test_train_throughput_program_memory_is_each_rows_own_and_grows_with_seeds()
 
     bench = scripts.load("train_throughput", "benchmarks")
     rows = [bench.measure("nav", "base", 4, 4, 1, 1, seeds) for seeds in (2, 1)]  # the larger first
+    train = gj.make_train(gj.Config.preset("nav", "paper", method="base", num_envs=4, rollout_steps=4))
     for row, seeds in zip(rows, (2, 1)):
-        cfg = gj.Config.preset("nav", "paper", method="base", num_envs=4, rollout_steps=4)
-        train = gj.make_train(cfg)
         state = jax.eval_shape(over_seeds(train.init, seeds), jax.random.split(jax.random.PRNGKey(0), seeds))
         state_gib = sum(x.size * x.dtype.itemsize for x in jax.tree.leaves(state)) / 2**30
         assert row["program_gib"] >= state_gib, (row["program_gib"], state_gib)

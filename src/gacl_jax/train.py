@@ -291,21 +291,18 @@ def make_train(cfg: Config, reference: Any = None, vae_params: Any = None, verbo
         stacked = jax.tree.map(lambda *xs: jnp.stack(xs), *agents)
         learned, m_agents, episodes, scores, rewards = jax.vmap(learn)(
             stacked, jnp.stack([k_roll_s, k_roll_a][:len(agents)]), jnp.stack([k_upd_s, k_upd_a][:len(agents)]))
-        student, m_s, ep_s, scores_s = (_index(x, 0) for x in (learned, m_agents, episodes, scores))
-        metrics = episode_means(ep_s, "student")
-        metrics.update({f"student/{k}": v for k, v in m_s.items()})
-        nonfinite = jnp.maximum(ts.nonfinite, m_s["nonfinite"])
-
-        antagonist, scores_a = ts.antagonist, scores_s
-        if curriculum.needs_antagonist:
-            antagonist, m_a, ep_a, scores_a = (_index(x, 1) for x in (learned, m_agents, episodes, scores))
-            metrics.update(episode_means(ep_a, "antagonist"))
-            metrics.update({f"antagonist/{k}": v for k, v in m_a.items()})
-            nonfinite = jnp.maximum(nonfinite, m_a["nonfinite"])
+        metrics, nonfinite = {}, ts.nonfinite
+        for i, name in enumerate(("student", "antagonist")[:len(agents)]):
+            metrics.update(episode_means(_index(episodes, i), name))
+            metrics.update({f"{name}/{k}": v for k, v in _index(m_agents, i).items()})
+            nonfinite = jnp.maximum(nonfinite, m_agents["nonfinite"][i])
+        last = len(agents) - 1  # without an antagonist, the student's scores stand for both
+        student, antagonist = _index(learned, 0), (_index(learned, 1) if last else ts.antagonist)
+        scores_s, scores_a = _index(scores, 0), _index(scores, last)
 
         low, high = jax.vmap(env.return_range)(tasks)
         results = methods.Results(student=scores_s, antagonist=scores_a,
-                                  student_return_norm=normalised_return(ep_s, rewards[0], low, high))
+                                  student_return_norm=normalised_return(_index(episodes, 0), rewards[0], low, high))
         cstate, m_c = curriculum.observe(ts.curriculum, proposal, results, k_obs)
         metrics.update(m_c)
         nonfinite = jnp.maximum(nonfinite, m_c.get("teacher/nonfinite", jnp.float32(0.0)))

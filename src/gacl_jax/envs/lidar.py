@@ -249,9 +249,10 @@ def scan(scene: Scene, pose: jax.Array, max_range: float = DEFAULT_RANGE) -> jax
         best, _ = nearest(best, tuple(c[i] for c in chunks))
         return i + 1, best
 
-    head = min(HEAD_CHUNKS, chunks[0].shape[0])  # static bounds: a fixed-length loop
+    num_chunks = chunks[0].shape[0]
+    head = min(HEAD_CHUNKS, num_chunks)  # static bounds: a fixed-length loop
     _, best = jax.lax.fori_loop(0, head, lambda _, carry: body(carry),
                                 (jnp.int32(0), jnp.full(NUM_BEAMS, jnp.inf, jnp.float32)))
-    if head < chunks[0].shape[0]:
+    if head < num_chunks:
         _, best = jax.lax.while_loop(lambda carry: carry[0] < needed, body, (jnp.int32(head), best))
     return jnp.minimum(best, jnp.float32(max_range)).astype(jnp.float32)
