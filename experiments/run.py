@@ -99,7 +99,10 @@ def main(argv=None) -> int:
                                     reference_path=args.reference, time_limit=_seconds(args.time_limit), sweep=sweep)
         except gj.ConfigError as e:
             raise SystemExit(f"config error: {e}")
-    if not args.no_eval:
+    if result["steps"] < cfg.num_outer_steps:  # stopped by --time-limit: evaluate the finished run, not this one
+        print(f"stopped at outer step {result['steps']} of {cfg.num_outer_steps}: no held-out evaluation until "
+              f"--resume {out} finishes the run")
+    elif not args.no_eval:
         report = gj.evaluate(cfg, result["state"], jax.random.PRNGKey(args.seed + 1), num_tasks=args.eval_tasks)
         record = {k: v for k, v in report.items() if k != "per_seed"}
         record["per_seed"] = {k: v.tolist() for k, v in report["per_seed"].items()}

@@ -74,6 +74,21 @@ def test_time_limit_checkpoints_and_stops(tmp_path):
     assert experiment.checkpoint.steps(out / experiment.CHECKPOINT_DIR) == [1]
 
 
+def test_cli_evaluates_only_a_finished_run(tmp_path, capsys):
+    """run.py stopped by --time-limit writes no held-out evaluation (it would score a half-trained
+    policy as the run's result); --resume finishes the run and then evaluates it."""
+    out = tmp_path / "cli"
+    run = scripts.load("run")
+    argv = ["--env", "nav", "--preset", "tiny", "--method", "base", "--set", f"num_outer_steps={OUTER_STEPS}",
+            "--chunk", "1", "--eval-tasks", "4", "--out", str(out)]
+    assert run.main(argv + ["--time-limit", "0"]) == 0
+    assert "no held-out evaluation" in capsys.readouterr().out
+    assert not (out / "evaluation.json").exists()
+    assert run.main(["--resume", str(out), "--eval-tasks", "4"]) == 0
+    assert json.loads((out / "evaluation.json").read_text())["num_tasks"] == 4
+    assert len(experiment.read_metrics(out / experiment.METRICS_FILE)["step"]) == OUTER_STEPS
+
+
 def test_load_policy_is_the_trained_student(base_run):
     out, result = base_run
     policy = jax.jit(gj.load_policy(out))
