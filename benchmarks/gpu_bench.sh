@@ -24,8 +24,8 @@ curriculum_run() {
 run_stage() {
   case $1 in
     # issue 10: three runs share the card (each is latency-bound at 128 envs; their compiles overlap
-    # on the host's cores), so their SPS lines are not speed figures; student env steps as Base RL's
-    # 120 outer steps (gacl_plr also trains an antagonist)
+    # on the host's cores), so their SPS lines are not speed figures; every run takes as many env steps
+    # as session 6's Base RL (120 outer steps; gacl_plr also trains an antagonist, so 60)
     curricula_nav) (export XLA_PYTHON_CLIENT_PREALLOCATE=false
         curriculum_run plr10 plr 120 & curriculum_run accel10 accel 120 & curriculum_run gaclplr10 gacl_plr 60 & wait
         tail -n 3 "$OUT"/plr10.log "$OUT"/accel10.log "$OUT"/gaclplr10.log) ;;
