@@ -31,6 +31,9 @@ import re
 import sys
 
 
+CPU_BOOKKEEPING = ("ThunkExecutor", "ThreadpoolListener")  # event names of the CPU backend that are no op
+
+
 def load_events(trace_dir: str | pathlib.Path) -> list[dict]:
     """The events of the newest `*.trace.json.gz` under trace_dir."""
     paths = sorted(pathlib.Path(trace_dir).rglob("*.trace.json.gz"), key=lambda p: p.stat().st_mtime)
@@ -45,7 +48,8 @@ def device_ops(events: list[dict]) -> dict[str, list[dict]]:
     """{device: its ops}: the leaf complete ("X") events of each `/device:*` process (on a GPU,
     of its "Stream ..." threads, where kernels and copies run, when it has such threads), or,
     with no device process (the CPU backend), of the host's XLA executor threads (names with
-    "XLA" or "PjRt"; their "end: ..." markers and ThunkExecutor events dropped). Leaf: an event
+    "XLA" or "PjRt"; their "end: ..." markers and the bookkeeping of the executor and of its
+    thread pool, ThunkExecutor and ThreadpoolListener events, dropped). Leaf: an event
     that contains no other event of its thread (a `while` or an executable wrapping its ops is
     not itself an op)."""
     procs = {e["pid"]: e["args"]["name"] for e in events if e.get("ph") == "M" and e.get("name") == "process_name"}
@@ -58,7 +62,7 @@ def device_ops(events: list[dict]) -> dict[str, list[dict]]:
     device = {t: evs for t, evs in per_thread.items() if procs.get(t[0], "").startswith("/device:")}
     streams = {t: evs for t, evs in device.items() if threads.get(t, "").startswith("Stream")}
     chosen = streams or device or {  # the CPU backend: its executor's own bookkeeping is no op
-        t: [e for e in evs if not e["name"].startswith("ThunkExecutor")] for t, evs in per_thread.items()
+        t: [e for e in evs if not e["name"].startswith(CPU_BOOKKEEPING)] for t, evs in per_thread.items()
         if "XLA" in threads.get(t, "") or "PjRt" in threads.get(t, "")}
     out: dict[str, list[dict]] = collections.defaultdict(list)
     for t, evs in chosen.items():

@@ -189,6 +189,24 @@ def test_trace_summary_counts_stream_ops_once_and_their_busy_union():
     assert [(t["op"], t["count"]) for t in s["top"]] == [("gemm", 1), ("loop_add_fusion", 2), ("MemcpyDtoH", 1)]
 
 
+def test_trace_summary_counts_no_cpu_bookkeeping_as_ops():
+    """The CPU backend's XLA threads also record their executor's and thread pool's bookkeeping
+    (as the profiler writes them: a ThunkExecutor span around the ops, ThreadpoolListener
+    regions of an op split over threads, "end: ..." markers): only the two fusions are ops."""
+    summary = scripts.load("trace_summary", "benchmarks")
+    meta = [{"ph": "M", "name": "process_name", "pid": 1, "args": {"name": "/host:CPU"}},
+            {"ph": "M", "name": "thread_name", "pid": 1, "tid": 5, "args": {"name": "tf_XLAEigen/123"}},
+            {"ph": "M", "name": "thread_name", "pid": 1, "tid": 6, "args": {"name": "python"}}]
+    x = lambda tid, name, ts, dur: {"ph": "X", "pid": 1, "tid": tid, "name": name, "ts": ts, "dur": dur}
+    events = meta + [x(5, "ThunkExecutor::Execute", 0, 100), x(5, "loop_add_fusion.3", 10, 10),
+                     x(5, "ThreadpoolListener::StartRegion", 30, 1), x(5, "ThreadpoolListener::Record", 32, 1),
+                     x(5, "dot.2", 40, 20), x(5, "ThreadpoolListener::StopRegion", 70, 1),
+                     x(5, "end: loop_add_fusion.3", 80, 1), x(6, "PjitFunction", 0, 200)]
+    s = summary.summarise(events)
+    assert s["ops"] == 2 and [t["op"] for t in s["top"]] == ["dot", "loop_add_fusion"]
+    assert s["busy_s"] == pytest.approx(30e-6)
+
+
 def test_trace_summary_keeps_only_leaf_events_of_a_thread():
     summary = scripts.load("trace_summary", "benchmarks")
     evs = [{"ts": 0, "dur": 100, "name": "while"}, {"ts": 10, "dur": 5, "name": "a"},
