@@ -152,6 +152,21 @@ def test_every_method_runs_on_nav(method, nav_reference):
         assert ("regret" in out.metrics) == has_antagonist
 
 
+def test_fewer_envs_and_reference_tasks_than_the_snapshot_keeps(nav_reference):
+    """With 2 envs and a reference set of 3 tasks (the snapshot keeps 4 of each outer step's
+    tasks), the state's snapshot holds the 2 tasks of the last outer step from the start."""
+    cfg = _tiny(method="base", num_envs=2)
+    reference = jax.tree.map(lambda x: x[:3], nav_reference)
+    train = gj.make_train(cfg, reference=reference)
+    first = jax.jit(train.init)(jax.random.PRNGKey(0))
+    last, metrics = jax.jit(train.run, static_argnums=1)(first, 2)
+    assert first.snapshot.grid.shape == last.snapshot.grid.shape == (2, 30, 30)
+    _finite(metrics)
+    # base draws reference tasks: every snapshot task is one of the three
+    matches = np.asarray(last.snapshot.grid)[:, None] == np.asarray(reference.grid)[None]
+    assert np.all(np.any(np.all(matches, axis=(2, 3)), axis=1))
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("method", METHODS)
 def test_every_method_runs_on_quadruped(method):

@@ -63,7 +63,8 @@ class TrainState:
     key:                 uint32 [2], the run's PRNG key.
     step:                int32 [], outer steps done.
     nonfinite:           float32 [], 1.0 once any loss, gradient or parameter was NaN or inf.
-    snapshot:            the first NUM_SNAPSHOT_TASKS tasks of the latest outer step.
+    snapshot:            the first NUM_SNAPSHOT_TASKS tasks (fewer with fewer envs) of the latest
+                         outer step.
     hparams:             {SWEEPABLE field: float32 []}, this run's swept hyperparameters ({} if none).
     """
 
@@ -241,6 +242,7 @@ def make_train(cfg: Config, reference: Any = None, vae_params: Any = None, verbo
     curriculum = methods.make_curriculum(cfg, domain, vae_params, verbose=verbose)
     network = networks.make_network(cfg.student, env.action_size)
     num_slots, num_steps = cfg.num_envs, cfg.rollout_steps
+    num_snapshot = min(NUM_SNAPSHOT_TASKS, num_slots)
     agents_per_step = 2 if curriculum.needs_antagonist else 1
 
     def init(key: jax.Array, hparams: dict | None = None) -> TrainState:
@@ -255,7 +257,8 @@ def make_train(cfg: Config, reference: Any = None, vae_params: Any = None, verbo
         cstate = curriculum.init(k_c)
         if "curriculum.epsilon" in hparams:
             cstate = _with_epsilon(cstate, hparams["curriculum.epsilon"])
-        snapshot = jax.tree.map(lambda x: x[:NUM_SNAPSHOT_TASKS], domain.reference)
+        # as many tasks as each outer step keeps, whatever the reference set's size
+        snapshot = jax.tree.map(lambda x: x[np.arange(num_snapshot) % x.shape[0]], domain.reference)
         return replicate(mesh, TrainState(student=student, antagonist=antagonist, curriculum=cstate, key=key,
                                           step=jnp.int32(0), nonfinite=jnp.float32(0.0), snapshot=snapshot,
                                           hparams=hparams))
@@ -316,7 +319,7 @@ def make_train(cfg: Config, reference: Any = None, vae_params: Any = None, verbo
         metrics["nonfinite"] = nonfinite
         new = TrainState(student=student, antagonist=antagonist, curriculum=cstate, key=key, step=ts.step + 1,
                          nonfinite=nonfinite,
-                         snapshot=jax.tree.map(lambda x: x[:NUM_SNAPSHOT_TASKS], tasks), hparams=ts.hparams)
+                         snapshot=jax.tree.map(lambda x: x[:num_snapshot], tasks), hparams=ts.hparams)
         return replicate(mesh, (new, metrics))
 
     def run(ts: TrainState, num_outer_steps: int) -> tuple[TrainState, dict]:
