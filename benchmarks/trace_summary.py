@@ -31,7 +31,8 @@ import re
 import sys
 
 
-CPU_BOOKKEEPING = ("ThunkExecutor", "ThreadpoolListener")  # event names of the CPU backend that are no op
+# event names of the CPU backend that are no op: its executor's and its thread pools' bookkeeping
+CPU_BOOKKEEPING = ("ThunkExecutor", "ThreadpoolListener", "SlinkyThreadPool")
 
 
 def load_events(trace_dir: str | pathlib.Path) -> list[dict]:
@@ -49,7 +50,7 @@ def device_ops(events: list[dict]) -> dict[str, list[dict]]:
     of its "Stream ..." threads, where kernels and copies run, when it has such threads), or,
     with no device process (the CPU backend), of the host's XLA executor threads (names with
     "XLA" or "PjRt"; their "end: ..." markers and the bookkeeping of the executor and of its
-    thread pool, ThunkExecutor and ThreadpoolListener events, dropped). Leaf: an event
+    thread pools, CPU_BOOKKEEPING, dropped). Leaf: an event
     that contains no other event of its thread (a `while` or an executable wrapping its ops is
     not itself an op)."""
     procs = {e["pid"]: e["args"]["name"] for e in events if e.get("ph") == "M" and e.get("name") == "process_name"}
