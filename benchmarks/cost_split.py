@@ -1,6 +1,6 @@
 """Where the time of one outer step goes, and how far each part is from the card's limits.
 
-    python benchmarks/cost_split.py --env nav --envs 128 --rollout-steps 256 --json split.json
+    python benchmarks/cost_split.py --env nav --envs 128 --rollout-steps 256 [--trace DIR] --json split.json
 
 Times each part of the loop as its own jitted sub-program (compiled first, then the median of
 `--repeats` calls, synchronised), on the same batch as the training loop:
@@ -19,11 +19,17 @@ For each part it reports XLA's cost analysis of the compiled program (FLOPs and 
 and the achieved rates beside the card's limits, measured in the same run: an f32 and a bf16
 matmul (8192^3) and a large device copy (bytes/s). Shares are of the gacl outer step; parts
 overlap (policy and sensing run inside the env-step rollout), so the shares are estimates.
+
+With `--trace DIR` each part also runs once more under `jax.profiler.trace` and reports the
+device ops that call executed (on a GPU about one kernel launch each), its device-to-host copies
+and how busy the device was (`trace_summary.py`): where a part is far from both limits, ops x
+launch latency is the bound, and these columns say which part's ops to cut.
 """
 from __future__ import annotations
 
 import argparse
 import json
+import re
 import statistics
 import sys
 import time
@@ -34,6 +40,7 @@ import numpy as np
 
 sys.path.insert(0, __file__.rsplit("/", 1)[0])
 from env_throughput import lidar_rollout, per_task_models, physics_rollout, sample_tasks  # noqa: E402
+import trace_summary  # noqa: E402
 
 
 def _time(compiled, *args, repeats: int) -> float:
@@ -46,8 +53,9 @@ def _time(compiled, *args, repeats: int) -> float:
     return statistics.median(times)
 
 
-def measure(name: str, fn, *args, repeats: int, calls_per_outer: float = 1.0) -> dict:
-    """Compile jit(fn) on args, time it; FLOPs / bytes from XLA's cost analysis."""
+def measure(name: str, fn, *args, repeats: int, trace_dir: str | None = None) -> dict:
+    """Compile jit(fn) on args (one outer step's worth of the part), time it; FLOPs / bytes from
+    XLA's cost analysis; with trace_dir, the executed device ops of one more call."""
     t0 = time.perf_counter()
     compiled = jax.jit(fn).lower(*args).compile()
     compile_s = time.perf_counter() - t0
@@ -55,8 +63,15 @@ def measure(name: str, fn, *args, repeats: int, calls_per_outer: float = 1.0) ->
     cost = compiled.cost_analysis()
     cost = cost[0] if isinstance(cost, (list, tuple)) else (cost or {})
     flops, nbytes = float(cost.get("flops", np.nan)), float(cost.get("bytes accessed", np.nan))
-    return {"part": name, "compile_s": compile_s, "seconds": seconds, "per_outer_s": seconds * calls_per_outer,
-            "flops": flops, "bytes": nbytes, "flops_per_s": flops / seconds, "bytes_per_s": nbytes / seconds}
+    row = {"part": name, "compile_s": compile_s, "per_outer_s": seconds,
+           "flops": flops, "bytes": nbytes, "flops_per_s": flops / seconds, "bytes_per_s": nbytes / seconds}
+    if trace_dir is not None:
+        part_dir = f"{trace_dir}/{re.sub(r'[^a-z0-9]+', '_', name.lower()).strip('_')}"
+        with jax.profiler.trace(part_dir):
+            jax.block_until_ready(compiled(*args))
+        profile = trace_summary.summarise(trace_summary.load_events(part_dir))
+        row.update(device_ops=profile["ops"], host_syncs=profile["host_syncs"], busy_share=profile["busy_share"])
+    return row
 
 
 def card_limits(repeats: int) -> dict:
@@ -80,6 +95,7 @@ def main(argv=None) -> int:
     p.add_argument("--rollout-steps", type=int, default=256)
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--preset", default="paper", help="sizes of the networks and the VAE")
+    p.add_argument("--trace", default=None, metavar="DIR", help="also count each part's executed device ops")
     p.add_argument("--json", default=None)
     args = p.parse_args(argv)
 
@@ -98,7 +114,7 @@ def main(argv=None) -> int:
 
     leaves, model_of = per_task_models(env, tasks)
     physics = physics_rollout(env, model_of, T)
-    rows.append(measure("physics", lambda l, d, k: physics(l, d, k).qpos, leaves, state.data, key, repeats=args.repeats))
+    rows.append(measure("physics", lambda l, d, k: physics(l, d, k).qpos, leaves, state.data, key, repeats=args.repeats, trace_dir=args.trace))
 
     network = networks.make_network(cfg.student, env.action_size)
     agent = ppo.init_agent(cfg.student, network, key, env.observation_size)
@@ -109,10 +125,10 @@ def main(argv=None) -> int:
             return jax.vmap(env.step)(s, a), None
         return jax.lax.scan(body, s, jax.random.split(k, T))[0].obs
 
-    rows.append(measure("env step", env_steps, state, key, repeats=args.repeats))
+    rows.append(measure("env step", env_steps, state, key, repeats=args.repeats, trace_dir=args.trace))
     if args.env == "nav":
         rows.append(measure("sensing (LiDAR scans)", lidar_rollout(env, T), state.info["scene"], state.data.qpos, key,
-                            repeats=args.repeats))
+                            repeats=args.repeats, trace_dir=args.trace))
 
     def policy(agent, obs, k):
         def body(c, k):
@@ -120,12 +136,12 @@ def main(argv=None) -> int:
             return c + a.sum() + lp.sum() + v.sum(), None
         return jax.lax.scan(body, 0.0, jax.random.split(k, T))[0]
 
-    rows.append(measure("policy", policy, agent, state.obs, key, repeats=args.repeats))
+    rows.append(measure("policy", policy, agent, state.obs, key, repeats=args.repeats, trace_dir=args.trace))
 
     _, transitions, last_value = jax.jit(lambda a, s, k: ppo.rollout(cfg.student, network, a, env, s, k, T))(
         agent, state, key)
     rows.append(measure("ppo update", lambda a, t, v, k: ppo.update(cfg.student, network, a, t, v, k)[0].params,
-                        agent, transitions, last_value, key, repeats=args.repeats))
+                        agent, transitions, last_value, key, repeats=args.repeats, trace_dir=args.trace))
 
     for method in ("gacl", "base"):
         mcfg = cfg.override({"method": method})
@@ -135,25 +151,28 @@ def main(argv=None) -> int:
 
             decode, _ = task_vae(mcfg, domains.make(mcfg).reference)  # the cached VAE make_train used
             z = jax.random.normal(key, (B, mcfg.vae.latent_dim))
-            rows.append(measure("vae decode", lambda z, k: jax.tree.leaves(decode(z, k)), z, key, repeats=args.repeats))
+            rows.append(measure("vae decode", lambda z, k: jax.tree.leaves(decode(z, k)), z, key, repeats=args.repeats, trace_dir=args.trace))
         s = jax.jit(over_seeds(train.init, 1))(jax.random.split(key, 1))
         rows.append(measure(f"outer step ({method})", lambda s: over_seeds(lambda x: train.run(x, 1), 1)(s)[1],
-                            s, repeats=args.repeats))
+                            s, repeats=args.repeats, trace_dir=args.trace))
 
     limits = card_limits(args.repeats)
     outer = next(r for r in rows if r["part"] == "outer step (gacl)")["per_outer_s"]
     print(f"# {jax.devices()[0].device_kind} ({jax.default_backend()}), jax {jax.__version__}, {args.env}, "
           f"B={B}, T={T}; limits: f32 matmul {limits['matmul_float32_flops_per_s'] / 1e12:.1f} TFLOP/s, bf16 "
           f"{limits['matmul_bfloat16_flops_per_s'] / 1e12:.1f} TFLOP/s, copy {limits['copy_bytes_per_s'] / 1e9:.0f} GB/s")
+    ops_header = f" {'device ops':>10s} {'D2H':>6s} {'busy':>5s}" if args.trace else ""
     print(f"{'part':40s} {'compile s':>9s} {'s/outer':>9s} {'share':>6s} {'GFLOP':>9s} {'GB':>8s} "
-          f"{'% f32 peak':>10s} {'% copy bw':>9s}")
+          f"{'% f32 peak':>10s} {'% copy bw':>9s}{ops_header}")
     for r in rows:
         r["share_of_gacl_outer"] = r["per_outer_s"] / outer
         r["flops_vs_f32_peak"] = r["flops_per_s"] / limits["matmul_float32_flops_per_s"]
         r["bytes_vs_copy_bw"] = r["bytes_per_s"] / limits["copy_bytes_per_s"]
+        ops = (f" {r['device_ops']:10,d} {r['host_syncs']:6,d} {100 * r['busy_share']:4.0f}%"
+               if args.trace else "")
         print(f"{r['part']:40s} {r['compile_s']:9.1f} {r['per_outer_s']:9.4f} {100 * r['share_of_gacl_outer']:5.1f}% "
               f"{r['flops'] / 1e9:9.2f} {r['bytes'] / 1e9:8.3f} {100 * r['flops_vs_f32_peak']:9.2f}% "
-              f"{100 * r['bytes_vs_copy_bw']:8.2f}%")
+              f"{100 * r['bytes_vs_copy_bw']:8.2f}%{ops}")
     if args.json:
         with open(args.json, "w") as f:
             json.dump({"device": jax.devices()[0].device_kind, "env": args.env, "num_envs": B, "rollout_steps": T,

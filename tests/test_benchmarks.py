@@ -192,7 +192,8 @@ def test_trace_summary_counts_stream_ops_once_and_their_busy_union():
 def test_trace_summary_counts_no_cpu_bookkeeping_as_ops():
     """The CPU backend's XLA threads also record their executor's and thread pool's bookkeeping
     (as the profiler writes them: a ThunkExecutor span around the ops, ThreadpoolListener
-    regions of an op split over threads, "end: ..." markers): only the two fusions are ops."""
+    regions of an op split over threads, a wait on the Slinky pool, "end: ..." markers): only
+    the fusion and the dot are ops."""
     summary = scripts.load("trace_summary", "benchmarks")
     meta = [{"ph": "M", "name": "process_name", "pid": 1, "args": {"name": "/host:CPU"}},
             {"ph": "M", "name": "thread_name", "pid": 1, "tid": 5, "args": {"name": "tf_XLAEigen/123"}},
@@ -201,7 +202,8 @@ def test_trace_summary_counts_no_cpu_bookkeeping_as_ops():
     events = meta + [x(5, "ThunkExecutor::Execute", 0, 100), x(5, "loop_add_fusion.3", 10, 10),
                      x(5, "ThreadpoolListener::StartRegion", 30, 1), x(5, "ThreadpoolListener::Record", 32, 1),
                      x(5, "dot.2", 40, 20), x(5, "ThreadpoolListener::StopRegion", 70, 1),
-                     x(5, "end: loop_add_fusion.3", 80, 1), x(6, "PjitFunction", 0, 200)]
+                     x(5, "SlinkyThreadPool::Await", 75, 3), x(5, "end: loop_add_fusion.3", 80, 1),
+                     x(6, "PjitFunction", 0, 200)]
     s = summary.summarise(events)
     assert s["ops"] == 2 and [t["op"] for t in s["top"]] == ["dot", "loop_add_fusion"]
     assert s["busy_s"] == pytest.approx(30e-6)
@@ -229,3 +231,21 @@ def test_trace_summary_reads_a_cpu_profile_of_a_jitted_loop(tmp_path):
     assert s["ops"] >= 20 and dots >= 20 and 0 < s["busy_s"] <= s["span_s"] * len(s["devices"])
     with pytest.raises(FileNotFoundError, match="trace.json.gz"):
         summary.load_events(tmp_path / "nothing")
+
+
+@pytest.mark.slow
+def test_cost_split_times_and_counts_every_part(tmp_path):
+    """Every part of the nav outer step is timed and traced: the gacl outer step is the 100 %
+    the shares are of, and it executes more device ops than the env-step rollout it contains,
+    which in turn executes more than its LiDAR scans alone."""
+    out = tmp_path / "split.json"
+    scripts.load("cost_split", "benchmarks").main([
+        "--env", "nav", "--envs", "2", "--rollout-steps", "2", "--repeats", "1", "--preset", "tiny",
+        "--trace", str(tmp_path / "traces"), "--json", str(out)])
+    parts = {r["part"]: r for r in json.loads(out.read_text())["parts"]}
+    assert set(parts) == {"physics", "env step", "sensing (LiDAR scans)", "policy", "ppo update", "vae decode",
+                          "outer step (gacl)", "outer step (base)"}
+    assert parts["outer step (gacl)"]["share_of_gacl_outer"] == pytest.approx(1.0)
+    assert all(r["per_outer_s"] > 0 and r["device_ops"] > 0 for r in parts.values())
+    ops = {name: r["device_ops"] for name, r in parts.items()}
+    assert ops["outer step (gacl)"] > ops["env step"] > ops["sensing (LiDAR scans)"]
