@@ -5,7 +5,9 @@
 # ./bench_out). Limits are from H100/H200 compile times (GACL at 1024 envs: ~60 s per program).
 #   benchmarks/gpu_bench.sh env_nav train_nav             # about 6 minutes
 #   benchmarks/gpu_bench.sh                               # every stage, about 25 minutes (several calls)
-# ppo_vs_brax.py (about 5 minutes at --outer-steps 100) and curricula_nav (about 8) are their own calls.
+# ppo_vs_brax.py (about 5 minutes at --outer-steps 100) and curricula_nav (about 8) are their own calls;
+# base128, gacl128, env128 and cost_nav128 (issue 7's 128-env comparisons, 3-5 minutes each) are
+# not in the default list either.
 set -u
 . benchmarks/device_prelude.sh || exit 1
 # One curriculum run of the methods comparison at the paper's size (10 seeds, the same 1000 held-out
@@ -21,8 +23,28 @@ curriculum_run() {
   fi > /dev/null
   for f in config.json metrics.csv evaluation.json; do [ -f runs/$name/$f ] && cp runs/$name/$f "$OUT/${name}_$f"; done
 }
+# A baseline commit checked out beside HEAD, printed as the prefix that runs a command there
+# (`stage` runs its command through `timeout`, which cannot run a shell function).
+at_commit() {
+  [ -d /tmp/at_$1 ] || git worktree add -f /tmp/at_$1 $1 > /dev/null 2>&1 || { echo false; return 1; }  # a stage that fails
+  echo env -C /tmp/at_$1 PYTHONPATH=/tmp/site:/tmp/at_$1/src JAX_COMPILATION_CACHE_DIR=/tmp/at_$1/.jaxcache
+}
+T128="python3 benchmarks/train_throughput.py --env nav --envs 128 --outer-steps 5 --repeats 2"
+E128="python3 benchmarks/env_throughput.py --env nav --batch 128 4096 16384 --steps 20"
 run_stage() {
   case $1 in
+    # issue 7: the latency-bound 128-env loop at HEAD beside the commits before each change made
+    # for it (608f219: before the zero-row solver skip; 6bd6058: before the side-by-side agents;
+    # 68aad14: before the LiDAR's fixed-length head), each pair in one call on one card
+    base128) stage base128_head 90 $T128 --methods base --json "$OUT/base128_head.json"
+        stage base128_608f219 90 $(at_commit 608f219) $T128 --methods base --json "$OUT/base128_608f219.json" ;;
+    gacl128) stage gacl128_head 150 $T128 --methods gacl --json "$OUT/gacl128_head.json"
+        stage gacl128_6bd6058 150 $(at_commit 6bd6058) $T128 --methods gacl --json "$OUT/gacl128_6bd6058.json" ;;
+    env128) stage env128_head 100 $E128 --json "$OUT/env128_head.json"
+        stage env128_608f219 100 $(at_commit 608f219) $E128 --json "$OUT/env128_608f219.json"
+        stage env128_68aad14 100 $(at_commit 68aad14) $E128 --json "$OUT/env128_68aad14.json" ;;
+    cost_nav128) stage cost_nav128 280 python3 benchmarks/cost_split.py --env nav --envs 128 --repeats 2 \
+        --trace /tmp/cost_traces --json "$OUT/cost_nav128.json" ;;
     # issue 10: three runs share the card (each is latency-bound at 128 envs; their compiles overlap
     # on the host's cores), so their SPS lines are not speed figures; every run takes as many env steps
     # as session 6's Base RL (120 outer steps; gacl_plr also trains an antagonist, so 60)
@@ -44,7 +66,7 @@ run_stage() {
     profile_nav128) stage profile_nav128 200 python3 benchmarks/train_throughput.py --env nav --methods base gacl --envs 128 --outer-steps 1 --repeats 1 \
         --trace /tmp/traces --json "$OUT/profile_nav128.json" ;;  # traces stay on the machine (too big to come back)
     cost_nav) stage cost_nav 150 python3 benchmarks/cost_split.py --env nav --envs 1024 --repeats 2 --json "$OUT/cost_nav.json" ;;
-    *) echo "unknown stage $1 (curricula_nav env_nav nav_variants quad_variants env_quad sharded_n1 train_nav train_nav_mjx train_quad_fast train_quad profile_nav128 cost_nav)"; return 2 ;;
+    *) echo "unknown stage $1 (curricula_nav base128 gacl128 env128 cost_nav128 env_nav nav_variants quad_variants env_quad sharded_n1 train_nav train_nav_mjx train_quad_fast train_quad profile_nav128 cost_nav)"; return 2 ;;
   esac
 }
 for name in "${@:-env_nav nav_variants quad_variants env_quad sharded_n1 train_nav train_nav_mjx train_quad_fast train_quad profile_nav128 cost_nav}"; do
