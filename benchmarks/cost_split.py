@@ -3,7 +3,10 @@
     python benchmarks/cost_split.py --env nav --envs 128 --rollout-steps 256 [--trace DIR] --json split.json
 
 Times each part of the loop as its own jitted sub-program (compiled first, then the median of
-`--repeats` calls, synchronised), on the same batch as the training loop:
+`--repeats` calls, synchronised), on the same batch as the training loop. Each returns all it
+computes (the whole env state, the whole agent): a program that returned one field of a loop's
+carry would let XLA drop the rest of the loop's work (a rollout returning only observations
+skipped about 40 % of the nav env step's ops).
 
   physics        n_substeps vmapped mjx.step per env step (per-env heightfields), x T
   env step       the whole env step (physics + LiDAR or height sampling + obs + reward +
@@ -39,7 +42,7 @@ import jax.numpy as jnp
 import numpy as np
 
 sys.path.insert(0, __file__.rsplit("/", 1)[0])
-from env_throughput import lidar_rollout, per_task_models, physics_rollout, sample_tasks  # noqa: E402
+from env_throughput import env_rollout, lidar_rollout, per_task_models, physics_rollout, sample_tasks  # noqa: E402
 import trace_summary  # noqa: E402
 
 
@@ -114,18 +117,12 @@ def main(argv=None) -> int:
 
     leaves, model_of = per_task_models(env, tasks)
     physics = physics_rollout(env, model_of, T)
-    rows.append(measure("physics", lambda l, d, k: physics(l, d, k).qpos, leaves, state.data, key, repeats=args.repeats, trace_dir=args.trace))
+    rows.append(measure("physics", physics, leaves, state.data, key, repeats=args.repeats, trace_dir=args.trace))
 
     network = networks.make_network(cfg.student, env.action_size)
     agent = ppo.init_agent(cfg.student, network, key, env.observation_size)
 
-    def env_steps(s, k):
-        def body(s, k):
-            a = jax.random.uniform(k, (B, env.action_size), minval=-1.0, maxval=1.0)
-            return jax.vmap(env.step)(s, a), None
-        return jax.lax.scan(body, s, jax.random.split(k, T))[0].obs
-
-    rows.append(measure("env step", env_steps, state, key, repeats=args.repeats, trace_dir=args.trace))
+    rows.append(measure("env step", env_rollout(env, T), state, key, repeats=args.repeats, trace_dir=args.trace))
     if args.env == "nav":
         rows.append(measure("sensing (LiDAR scans)", lidar_rollout(env, T), state.info["scene"], state.data.qpos, key,
                             repeats=args.repeats, trace_dir=args.trace))
@@ -140,7 +137,7 @@ def main(argv=None) -> int:
 
     _, transitions, last_value = jax.jit(lambda a, s, k: ppo.rollout(cfg.student, network, a, env, s, k, T))(
         agent, state, key)
-    rows.append(measure("ppo update", lambda a, t, v, k: ppo.update(cfg.student, network, a, t, v, k)[0].params,
+    rows.append(measure("ppo update", lambda a, t, v, k: ppo.update(cfg.student, network, a, t, v, k)[0],
                         agent, transitions, last_value, key, repeats=args.repeats, trace_dir=args.trace))
 
     for method in ("gacl", "base"):
@@ -153,7 +150,7 @@ def main(argv=None) -> int:
             z = jax.random.normal(key, (B, mcfg.vae.latent_dim))
             rows.append(measure("vae decode", lambda z, k: jax.tree.leaves(decode(z, k)), z, key, repeats=args.repeats, trace_dir=args.trace))
         s = jax.jit(over_seeds(train.init, 1))(jax.random.split(key, 1))
-        rows.append(measure(f"outer step ({method})", lambda s: over_seeds(lambda x: train.run(x, 1), 1)(s)[1],
+        rows.append(measure(f"outer step ({method})", lambda s: over_seeds(lambda x: train.run(x, 1), 1)(s),
                             s, repeats=args.repeats, trace_dir=args.trace))
 
     limits = card_limits(args.repeats)
