@@ -148,7 +148,8 @@ def main(argv=None) -> int:
 
             decode, _ = task_vae(mcfg, domains.make(mcfg).reference)  # the cached VAE make_train used
             z = jax.random.normal(key, (B, mcfg.vae.latent_dim))
-            rows.append(measure("vae decode", lambda z, k: jax.tree.leaves(decode(z, k)), z, key, repeats=args.repeats, trace_dir=args.trace))
+            rows.append(measure("vae decode", lambda z, k: jax.tree.leaves(decode(z, k)), z, key,
+                                repeats=args.repeats, trace_dir=args.trace))
         s = jax.jit(over_seeds(train.init, 1))(jax.random.split(key, 1))
         rows.append(measure(f"outer step ({method})", lambda s: over_seeds(lambda x: train.run(x, 1), 1)(s),
                             s, repeats=args.repeats, trace_dir=args.trace))

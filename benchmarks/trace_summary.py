@@ -50,9 +50,8 @@ def device_ops(events: list[dict]) -> dict[str, list[dict]]:
     of its "Stream ..." threads, where kernels and copies run, when it has such threads), or,
     with no device process (the CPU backend), of the host's XLA executor threads (names with
     "XLA" or "PjRt"; their "end: ..." markers and the bookkeeping of the executor and of its
-    thread pools, CPU_BOOKKEEPING, dropped). Leaf: an event
-    that contains no other event of its thread (a `while` or an executable wrapping its ops is
-    not itself an op)."""
+    thread pools, CPU_BOOKKEEPING, dropped). Leaf: an event that contains no other event of its
+    thread (a `while` or an executable wrapping its ops is not itself an op)."""
     procs = {e["pid"]: e["args"]["name"] for e in events if e.get("ph") == "M" and e.get("name") == "process_name"}
     threads = {(e["pid"], e["tid"]): e["args"]["name"] for e in events
                if e.get("ph") == "M" and e.get("name") == "thread_name"}
