@@ -304,23 +304,6 @@ def test_scene_collision_env_steps_like_the_mjx_env(nav, mjx_collision_env, barn
     assert collided[:, :2].any(axis=0).all() and collided[:, 2:].sum() >= 1, "walls and obstacles are hit"
 
 
-def test_unrolled_substeps_step_as_the_loop_does(nav, barn_real):
-    """unroll_substeps only changes how XLA runs the substeps: the same poses, observations,
-    rewards and ends of episodes over 12 random steps on real maps (float32 rounding apart)."""
-    env, reset, step = nav
-    unrolled = gj.envs.make("nav", navigation.NavEnvConfig(unroll_substeps=True))
-    tasks = stack([_real_task(barn_real, m) for m in range(B)])
-    keys = jax.random.split(jax.random.key(5), B)
-    actions = jax.random.uniform(jax.random.key(6), (12, B, 2), minval=-1.0, maxval=1.0)
-    a, b = reset(keys, tasks), jax.jit(jax.vmap(unrolled.reset))(keys, tasks)
-    step_unrolled = jax.jit(jax.vmap(unrolled.step))
-    for action in actions:
-        a, b = step(a, action), step_unrolled(b, action)
-        np.testing.assert_array_equal(np.asarray(a.done), np.asarray(b.done))
-        for x, y in ((a.data.qpos, b.data.qpos), (a.obs, b.obs), (a.reward, b.reward)):
-            np.testing.assert_allclose(np.asarray(x), np.asarray(y), atol=1e-5)
-
-
 def test_truncation_next_task_and_overflow(nav, barn_real):
     """The time limit truncates (not terminates); the auto-reset starts `next_task`; a map that
     needs more LiDAR segments than the budget reports overflow."""
@@ -419,8 +402,7 @@ def test_reset_rejects_malformed_tasks(nav, change, message):
 @pytest.mark.parametrize("field, value", [("episode_length", 0), ("lidar_range", 0.0), ("lidar_range", 31.0),
                                           ("lidar_range", float("nan")), ("substeps", 2), ("v_min", 0.5),
                                           ("hfield_upsample", 0), ("lidar_segments", -1), ("frame_stack", 0),
-                                          ("time_penalty", -0.1), ("collision", "analytic"),
-                                          ("unroll_substeps", 1)])
+                                          ("time_penalty", -0.1), ("collision", "analytic")])
 def test_config_validation_names_the_field(field, value):
     with pytest.raises(gj.ConfigError, match=f"nav.{field}"):
         navigation.NavEnvConfig(**{field: value})

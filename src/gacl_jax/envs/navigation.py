@@ -64,12 +64,6 @@ auto-reset branch is computed for every env. A caller may still replace `next_ta
 (base.py): a step finds the cache stale (the task differs from the one it was built for) and
 rebuilds it inside a `lax.while_loop` that, under vmap, runs once if any env is stale and not
 at all otherwise.
-
-At the paper's 128 envs a step is bound by the number of XLA ops it executes (on a GPU about one
-kernel launch each), not by its arithmetic, and the physics substeps are most of them.
-`unroll_substeps=True` unrolls their loop, which lets XLA fuse across substeps: on the CPU at 128
-envs 1086 -> 811 executed ops per env step, with the env rollout's compile 9.8 -> 14.2 s
-(benchmarks/RESULTS.md, session 9). Off by default until measured on a GPU.
 """
 from __future__ import annotations
 
@@ -107,7 +101,6 @@ class NavEnvConfig:
     lidar_range: float = 5.0
     control_dt: float = 0.2  # seconds per env step
     substeps: int = 5  # physics substeps per env step
-    unroll_substeps: bool = False  # the substep loop unrolled: fewer ops per step, longer compile (cost note)
     collision: str = "scene"  # "scene" (the chassis vs the LiDAR's level set) or "mjx" (MJX contacts); see NavEnv
     hfield_upsample: int = 2  # heightfield vertices per map cell and axis
     lidar_segments: int = 768  # budget of level-set segments of the field (real maps: 77-435)
@@ -127,8 +120,6 @@ class NavEnvConfig:
                   f"must be in (0, 30] m, got {self.lidar_range!r}")
         v.positive("nav.control_dt", self.control_dt)
         v.positive("nav.substeps", self.substeps, integer=True)
-        v.require(isinstance(self.unroll_substeps, bool), "nav.unroll_substeps",
-                  f"must be a bool, got {self.unroll_substeps!r}")
         v.one_of("nav.collision", self.collision, COLLISION_CHECKS)
         v.require(self.control_dt / self.substeps <= ACTUATOR_TIME_CONSTANT + 1e-9, "nav.substeps",
                   f"control_dt / substeps must be <= {ACTUATOR_TIME_CONSTANT} s (explicit Euler with the "
@@ -298,7 +289,7 @@ class NavEnv:
                 return data, jnp.min(_contact(data).dist)
             return data, self.chassis_clearance(high, state.info["scene"], data.qpos)
 
-        data, min_dist = jax.lax.scan(substep, state.data, None, length=cfg.substeps, unroll=cfg.unroll_substeps)
+        data, min_dist = jax.lax.scan(substep, state.data, None, length=cfg.substeps)
         pose = data.qpos
         collision = jnp.min(min_dist) < 0
         before = jnp.linalg.norm(task.goal - start_pose[:2])
