@@ -6,7 +6,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, assume, given, settings
+from hypothesis import HealthCheck, assume, example, given, settings
 from hypothesis import strategies as st
 
 import gacl_jax as gj
@@ -216,6 +216,9 @@ def segment_distance_reference(p0, p1, q0, q1):
                       st.sampled_from([0.0, np.pi / 2, np.pi / 4, np.pi]) | st.floats(-np.pi, np.pi),
                       st.sampled_from([0.0, 0.055]) | st.floats(0.0, 0.3)),
        padding=st.integers(0, 3))
+# a diagonal row collinear with the axis, 0.26 m beyond its end: float32 rounding read a crossing
+@example(rows=[(lidar.HORIZONTAL, -0.3, 0.0, 0.0), (lidar.HORIZONTAL, -0.3, 0.0, 0.0),
+               (lidar.DIAGONAL, 0.0, 0.5, 0.2578125)], axis=(0.0, 0.0, np.pi / 4, 0.055), padding=0)
 def test_clearance_is_the_exact_segment_distance(rows, axis, padding):
     """`clearance` (+ radius) equals the float64 segment-to-segment distance to the nearest valid
     row, for all three kinds, crossing, touching, collinear and parallel cases (the offsets and

@@ -161,6 +161,14 @@ def union(*scenes: Scene) -> Scene:
     return Scene(**rows, dropped=sum(s.dropped for s in scenes))
 
 
+# metres: endpoints nearer than this to the other segment's line do not straddle it. Collinear
+# segments' cross products come out of float32 (and XLA's fused multiply-adds) a few 1e-9 m to
+# 1e-7 m off zero, of either sign, which read as a crossing (a false collision at distance 0);
+# a real crossing missed this way is within about this distance of an endpoint, which the
+# endpoint distances then give.
+STRADDLE_TOLERANCE = 1e-6
+
+
 def clearance(scene: Scene, p0: jax.Array, p1: jax.Array, radius: float) -> jax.Array:
     """float32 []: distance from the segment p0-p1 (float32 [2] each) to the nearest valid segment
     of `scene`, minus `radius`: negative when a capsule of that axis and radius overlaps the
@@ -168,7 +176,7 @@ def clearance(scene: Scene, p0: jax.Array, p1: jax.Array, radius: float) -> jax.
 
     Two segments that do not cross are as far apart as the nearest of their four endpoints is
     from the other segment; they cross when each one's endpoints lie strictly on both sides of
-    the other's line (touching is an endpoint at distance 0). Everything per row is products,
+    the other's line, farther than STRADDLE_TOLERANCE (touching is an endpoint at distance 0). Everything per row is products,
     compares and clamps on squared distances, with one square root at the end: the divisions
     (by the rows' squared lengths) depend on the scene alone, which the nav env's substep loop
     keeps fixed, so XLA computes them once per env step, not per substep.
@@ -194,9 +202,11 @@ def clearance(scene: Scene, p0: jax.Array, p1: jax.Array, radius: float) -> jax.
 
     nearest = jnp.minimum(jnp.minimum(squared_to_rows(px, py), squared_to_rows(qx, qy)),
                           jnp.minimum(squared_to_axis(ax, ay), squared_to_axis(bx, by)))
-    # each segment's endpoints strictly on both sides of the other's line
-    rows_straddle = (dx * (ay - py) - dy * (ax - px)) * (dx * (by - py) - dy * (bx - px)) < 0
-    axis_straddles = (ex * (py - ay) - ey * (px - ax)) * (ex * (qy - ay) - ey * (qx - ax)) < 0
+    # each segment's endpoints strictly on both sides of the other's line: the product of their
+    # signed distances to it (cross product x cross product / squared length) below -tolerance^2
+    tolerance2 = STRADDLE_TOLERANCE ** 2
+    rows_straddle = (dx * (ay - py) - dy * (ax - px)) * (dx * (by - py) - dy * (bx - px)) * inverse_d < -tolerance2
+    axis_straddles = (ex * (py - ay) - ey * (px - ax)) * (ex * (qy - ay) - ey * (qx - ax)) * inverse_e < -tolerance2
     squared = jnp.where(scene.valid, jnp.where(rows_straddle & axis_straddles, 0.0, nearest), jnp.inf)
     return (jnp.sqrt(jnp.min(squared)) - radius).astype(jnp.float32)
 
