@@ -6,7 +6,7 @@
 #   benchmarks/gpu_bench.sh env_nav train_nav             # about 6 minutes
 #   benchmarks/gpu_bench.sh                               # every stage, about 25 minutes (several calls)
 # ppo_vs_brax.py (about 5 minutes at --outer-steps 100) and curricula_nav (about 8) are their own calls;
-# base128, gacl128, env128, cmdbuf128, loops128, seeds128 and cost_nav128 (issue 7's 128-env comparisons, 3-5 minutes each) are
+# base128, gacl128, env128, cmdbuf128, loops_base128, loops128, seeds128 and cost_nav128 (issue 7's 128-env comparisons, 3-5 minutes each) are
 # not in the default list either.
 set -u
 . benchmarks/device_prelude.sh || exit 1
@@ -28,6 +28,16 @@ curriculum_run() {
 at_commit() {
   [ -d /tmp/at_$1 ] || git worktree add -f /tmp/at_$1 $1 > /dev/null 2>&1 || { echo false; return 1; }  # a stage that fails
   echo env -C /tmp/at_$1 PYTHONPATH=/tmp/site:/tmp/at_$1/src JAX_COMPILATION_CACHE_DIR=/tmp/at_$1/.jaxcache
+}
+# The working tree with benchmarks/patches/NAME.patch applied, in /tmp/with_NAME, printed as a prefix
+# like at_commit's: a variant measured beside HEAD without a commit of its own.
+with_patch() {
+  local root=$PWD dir=/tmp/with_$1
+  if [ ! -d $dir ]; then
+    mkdir -p $dir && cp -r src benchmarks experiments pyproject.toml $dir/ \
+      && git -C $dir apply "$root/benchmarks/patches/$1.patch" || { rm -rf $dir; echo false; return 1; }
+  fi
+  echo env -C $dir PYTHONPATH=/tmp/site:$dir/src JAX_COMPILATION_CACHE_DIR=$dir/.jaxcache
 }
 T128="python3 benchmarks/train_throughput.py --env nav --envs 128 --outer-steps 5 --repeats 2"
 E128="python3 benchmarks/env_throughput.py --env nav --batch 128 4096 16384 --steps 20"
@@ -52,6 +62,15 @@ run_stage() {
           stage cmdbuf128_${m}_while 150 $T128 --methods $m --json "$OUT/cmdbuf128_${m}_while.json"
         XLA_FLAGS="--xla_gpu_enable_command_buffer=+WHILE --xla_gpu_command_buffer_unroll_loops=true" \
           stage cmdbuf128_${m}_unrolled 150 $T128 --methods $m --json "$OUT/cmdbuf128_${m}_unrolled.json"; done ;;
+    # Base RL alone, the two ways of taking the loops off the host side by side: XLA's +WHILE
+    # command buffers, and the nav step's own known-count loops unrolled (patches/nav_unrolled.patch:
+    # the substep scan and the LiDAR head; 10 loop-body runs per env step down to 1 in the CPU's census)
+    loops_base128) stage loops_base128_default 150 $T128 --methods base --json "$OUT/loops_base128_default.json"
+        XLA_FLAGS=--xla_gpu_enable_command_buffer=+WHILE \
+          stage loops_base128_while 150 $T128 --methods base --json "$OUT/loops_base128_while.json"
+        stage loops_base128_unrolled 150 $(with_patch nav_unrolled) $T128 --methods base --json "$OUT/loops_base128_unrolled.json"
+        XLA_FLAGS=--xla_gpu_enable_command_buffer=+WHILE \
+          stage loops_base128_unrolled_while 150 $(with_patch nav_unrolled) $T128 --methods base --json "$OUT/loops_base128_unrolled_while.json" ;;
     # the loops one env step runs on the GPU after XLA's own unrolling (loop_census.py)
     loops128) for m in base gacl; do stage loops128_$m 120 python3 benchmarks/loop_census.py --env nav --method $m \
         --preset paper --envs 128 --rollout-steps 7 --json "$OUT/loops128_$m.json"; done ;;
@@ -81,7 +100,7 @@ run_stage() {
     profile_nav128) stage profile_nav128 200 python3 benchmarks/train_throughput.py --env nav --methods base gacl --envs 128 --outer-steps 1 --repeats 1 \
         --trace /tmp/traces --json "$OUT/profile_nav128.json" ;;  # traces stay on the machine (too big to come back)
     cost_nav) stage cost_nav 150 python3 benchmarks/cost_split.py --env nav --envs 1024 --repeats 2 --json "$OUT/cost_nav.json" ;;
-    *) echo "unknown stage $1 (curricula_nav base128 gacl128 env128 cmdbuf128 loops128 seeds128 cost_nav128 env_nav nav_variants quad_variants env_quad sharded_n1 train_nav train_nav_mjx train_quad_fast train_quad profile_nav128 cost_nav)"; return 2 ;;
+    *) echo "unknown stage $1 (curricula_nav base128 gacl128 env128 cmdbuf128 loops_base128 loops128 seeds128 cost_nav128 env_nav nav_variants quad_variants env_quad sharded_n1 train_nav train_nav_mjx train_quad_fast train_quad profile_nav128 cost_nav)"; return 2 ;;
   esac
 }
 for name in "${@:-env_nav nav_variants quad_variants env_quad sharded_n1 train_nav train_nav_mjx train_quad_fast train_quad profile_nav128 cost_nav}"; do

@@ -285,3 +285,13 @@ def test_loop_census_of_the_nav_loop_follows_the_substeps(tmp_path):
         result = json.loads(out.read_text())
         assert (result["body_runs"], result["predicate_checks"]) == (1 + substeps + 4, 2)
         assert "navigation.py" in result["tree"] and "lidar.py" in result["tree"]
+
+
+@pytest.mark.parametrize("patch", sorted(p.name for p in (scripts.ROOT / "benchmarks" / "patches").glob("*.patch")))
+def test_benchmark_variant_patches_still_apply_to_the_tree(patch):
+    """gpu_bench.sh measures each benchmarks/patches/NAME.patch applied to the working tree
+    beside HEAD (`with_patch`): a patch that no longer applies would fail that stage on the card."""
+    import subprocess
+    path = scripts.ROOT / "benchmarks" / "patches" / patch
+    result = subprocess.run(["git", "apply", "--check", str(path)], cwd=scripts.ROOT, capture_output=True, text=True)
+    assert result.returncode == 0, result.stdout + result.stderr
