@@ -81,8 +81,23 @@ def test_vmap_over_seeds_equals_seeds_one_by_one(gacl_run):
             np.testing.assert_allclose(np.asarray(a)[s], b, rtol=1e-4, atol=1e-6, err_msg=f"seed {s}: state")
 
 
+def _assert_same_run(a, b):
+    """Integer, boolean and key leaves equal; float leaves to float32 rounding (rtol 1e-5, atol
+    1e-7): two compiled programs need not associate their float reductions alike."""
+    a, b = np.asarray(a), np.asarray(b)
+    if np.issubdtype(a.dtype, np.floating):
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-7)
+    else:
+        np.testing.assert_array_equal(a, b)
+
+
 def test_chunks_equal_one_scan(gacl_run):
-    """train.run in chunks of one outer step gives bit-identical state and metrics."""
+    """train.run in chunks of one outer step gives the state and metrics of one scan over all:
+    the same keys, counters, buffers and tasks, and floats equal to float32 rounding. Bit
+    identity is not asked for: the chunked program is another XLA program than the whole one,
+    free to fuse and associate its float reductions otherwise (with mujoco-mjx 4.2.0 on the
+    CPU the weights differ by up to 3e-8, a relative 3e-7). A resume at the same chunk size is
+    bit for bit (test_faults)."""
     cfg, train, _, whole = gacl_run
     state = jax.jit(train.init)(jax.random.PRNGKey(0))
     run = jax.jit(lambda s: train.run(s, 1))
@@ -91,9 +106,9 @@ def test_chunks_equal_one_scan(gacl_run):
         state, m = jax.block_until_ready(run(state))
         chunks.append(m)
     for a, b in zip(jax.tree.leaves(whole.state), jax.tree.leaves(state)):
-        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+        _assert_same_run(a, b)
     for k in ("regret", "student/value_loss", "difficulty"):
-        np.testing.assert_array_equal(np.concatenate([np.asarray(c[k]) for c in chunks]), np.asarray(whole.metrics[k]))
+        _assert_same_run(np.concatenate([np.asarray(c[k]) for c in chunks]), whole.metrics[k])
 
 
 def test_student_and_antagonist_learn_as_each_would_alone(gacl_run):
