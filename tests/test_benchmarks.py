@@ -2,6 +2,7 @@
 never asserted), called in-process through their `main(argv)`."""
 import argparse
 import json
+import subprocess
 
 import jax
 import jax.numpy as jnp
@@ -291,7 +292,6 @@ def test_loop_census_of_the_nav_loop_follows_the_substeps(tmp_path):
 def test_benchmark_variant_patches_still_apply_to_the_tree(patch):
     """gpu_bench.sh measures each benchmarks/patches/NAME.patch applied to the working tree
     beside HEAD (`with_patch`): a patch that no longer applies would fail that stage on the card."""
-    import subprocess
     path = scripts.ROOT / "benchmarks" / "patches" / patch
     result = subprocess.run(["git", "apply", "--check", str(path)], cwd=scripts.ROOT, capture_output=True, text=True)
     assert result.returncode == 0, result.stdout + result.stderr
