@@ -68,9 +68,9 @@ run_stage() {
     loops_base128) stage loops_base128_default 150 $T128 --methods base --json "$OUT/loops_base128_default.json"
         XLA_FLAGS=--xla_gpu_enable_command_buffer=+WHILE \
           stage loops_base128_while 150 $T128 --methods base --json "$OUT/loops_base128_while.json"
-        stage loops_base128_unrolled 150 $(with_patch nav_unrolled) $T128 --methods base --json "$OUT/loops_base128_unrolled.json"
+        stage loops_base128_patched 150 $(with_patch nav_unrolled) $T128 --methods base --json "$OUT/loops_base128_patched.json"
         XLA_FLAGS=--xla_gpu_enable_command_buffer=+WHILE \
-          stage loops_base128_unrolled_while 150 $(with_patch nav_unrolled) $T128 --methods base --json "$OUT/loops_base128_unrolled_while.json" ;;
+          stage loops_base128_patched_while 150 $(with_patch nav_unrolled) $T128 --methods base --json "$OUT/loops_base128_patched_while.json" ;;
     # the loops one env step runs on the GPU after XLA's own unrolling (loop_census.py)
     loops128) for m in base gacl; do stage loops128_$m 120 python3 benchmarks/loop_census.py --env nav --method $m \
         --preset paper --envs 128 --rollout-steps 7 --json "$OUT/loops128_$m.json"; done ;;
