@@ -1,5 +1,6 @@
 """PPO: GAE and losses against NumPy references, running statistics, rollout auto-reset, and
 learning on the toy point-mass env (tests/toy_env.py)."""
+import dataclasses
 import functools
 import math
 
@@ -343,6 +344,66 @@ def test_update_rejects_bad_shapes(rolled):
     with pytest.raises(ConfigError, match="num_minibatches"):
         jax.eval_shape(lambda: ppo.update(ppo.PPOConfig(hidden_sizes=(16,), num_minibatches=5), net, agent, tr,
                                           rolled["last_value"], jax.random.key(0)))
+
+
+NORM_CFG = ppo.PPOConfig(hidden_sizes=(16,), num_minibatches=4, update_epochs=2, normalize_returns=True)
+
+
+@pytest.fixture(scope="module")
+def scaled_update(rolled):
+    """cfg -> jitted scale -> (values, (agent, metrics)): one update of an agent whose
+    value-target statistics are (3 scale, (2 scale)^2) on the rollout with every reward, value
+    and bootstrap value multiplied by `scale`."""
+    net, tr = rolled["net"], rolled["transitions"]
+
+    def make(cfg):
+        def run(scale):
+            agent = rolled["agent"].replace(return_stats=ppo.RunningStats(
+                jnp.array([3.0]) * scale, jnp.array([4.0]) * scale**2, jnp.float32(50.0)))
+            values = ppo.value(cfg, net, agent, tr.obs)
+            scaled = tr.replace(reward=tr.reward * scale, value=values, bootstrap_value=tr.bootstrap_value * scale)
+            last = ppo.value(cfg, net, agent, rolled["final_state"].obs)
+            return values, ppo.update(cfg, net, agent, scaled, last, jax.random.key(3))
+        return jax.jit(run)
+
+    return {cfg.normalize_returns: make(cfg) for cfg in (NORM_CFG, dataclasses.replace(NORM_CFG, normalize_returns=False))}
+
+
+@settings(max_examples=5, deadline=None)
+@given(scale=st.sampled_from([0.1, 0.5, 7.0, 600.0, 1e4]))
+def test_normalized_returns_make_the_update_scale_free(scaled_update, scale):
+    """With normalize_returns, multiplying rewards (and so the value-target statistics and the
+    critic's values) by a scale > 0 leaves the update's parameters and losses unchanged, and
+    value() answers in reward units; without it the critic's update depends on the scale.
+    (Scales are kept where the variance floor _VAR_EPS = 1e-8 is negligible.)"""
+    values_1, (new_1, m_1) = scaled_update[True](1.0)
+    values_s, (new_s, m_s) = scaled_update[True](scale)
+    np.testing.assert_allclose(values_s, scale * values_1, rtol=1e-4, atol=1e-6 * scale)
+    for a, b in zip(jax.tree.leaves(new_1.params), jax.tree.leaves(new_s.params)):
+        np.testing.assert_allclose(a, b, rtol=2e-3, atol=2e-5)
+    for name in ("value_loss", "policy_loss", "explained_variance"):
+        np.testing.assert_allclose(m_1[name], m_s[name], rtol=2e-3, atol=1e-5)
+    np.testing.assert_allclose(new_s.return_stats.mean, scale * new_1.return_stats.mean, rtol=1e-4)
+    np.testing.assert_allclose(new_s.return_stats.var, scale**2 * new_1.return_stats.var, rtol=1e-3)
+    assert float(new_s.return_stats.count) == 50.0 + ROLL_T * ROLL_B
+    # the same experiment without normalisation: the value loss grows with the scale squared
+    _, (_, plain_1) = scaled_update[False](1.0)
+    _, (_, plain_s) = scaled_update[False](600.0)
+    assert float(plain_s["value_loss"]) > 1e3 * float(plain_1["value_loss"])
+
+
+def test_first_normalized_update_standardises_by_its_own_batch(rolled):
+    """An agent with no value-target statistics yet: its critic's old outputs are its raw values
+    and the targets are standardised by this batch's statistics, which it then keeps."""
+    net, tr = rolled["net"], rolled["transitions"]
+    agent = rolled["agent"]
+    assert float(agent.return_stats.count) == 0.0
+    new, metrics = jax.jit(lambda: ppo.update(NORM_CFG, net, agent, tr, rolled["last_value"], jax.random.key(3)))()
+    _, returns = ppo.gae(tr.reward, tr.value, tr.terminated, tr.truncated, tr.bootstrap_value, rolled["last_value"],
+                         NORM_CFG.gamma, NORM_CFG.gae_lambda)
+    np.testing.assert_allclose(new.return_stats.mean, [np.mean(returns)], rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(new.return_stats.var, [np.var(returns)], rtol=1e-4, atol=1e-6)
+    assert np.isfinite(float(metrics["value_loss"])) and float(metrics["value_loss"]) < 10.0
 
 
 # ---- PPO learns -----------------------------------------------------------------------------

@@ -54,6 +54,7 @@ class PPOConfig:
     anneal_lr: bool = False
     anneal_updates: int = 0
     obs_clip: float = 10.0
+    normalize_returns: bool = False
     recurrent: str = "none"
     recurrent_size: int = 128
 
@@ -68,7 +69,7 @@ class PPOConfig:
         v.non_negative("vf_coef", self.vf_coef)
         v.non_negative("ent_coef", self.ent_coef)
         v.positive("max_grad_norm", self.max_grad_norm)
-        for name in ("clip_value", "normalize_obs", "normalize_advantages", "anneal_lr"):
+        for name in ("clip_value", "normalize_obs", "normalize_advantages", "normalize_returns", "anneal_lr"):
             v.require(isinstance(getattr(self, name), bool), name, f"must be a bool, got {getattr(self, name)!r}")
         v.require(isinstance(self.hidden_sizes, tuple)
                   and all(isinstance(h, int) and not isinstance(h, bool) and h > 0 for h in self.hidden_sizes),
@@ -113,11 +114,14 @@ class RunningStats:
 
 @struct.dataclass
 class AgentState:
-    """params (flax), opt_state (optax), obs_stats, updates (int32 [], calls of `update` so far)."""
+    """params (flax), opt_state (optax), obs_stats, return_stats (RunningStats of the value
+    targets, shape [1]; used when cfg.normalize_returns), updates (int32 [], calls of `update`
+    so far)."""
 
     params: Any
     opt_state: Any
     obs_stats: RunningStats
+    return_stats: RunningStats
     updates: jax.Array
 
 
@@ -194,13 +198,20 @@ def update_stats(stats: RunningStats, obs: jax.Array) -> RunningStats:
     return RunningStats(mean, m2 / count, count)
 
 
+def _standardise(stats: RunningStats, x: jax.Array) -> jax.Array:
+    return (x - stats.mean) / jnp.sqrt(stats.var + _VAR_EPS)
+
+
+def _unstandardise(stats: RunningStats, x: jax.Array) -> jax.Array:
+    return x * jnp.sqrt(stats.var + _VAR_EPS) + stats.mean
+
+
 def normalize(cfg: PPOConfig, stats: RunningStats, obs: jax.Array) -> jax.Array:
     """obs [..., obs] -> float32 [..., obs], standardised and clipped when cfg.normalize_obs."""
     obs = obs.astype(jnp.float32)
     if not cfg.normalize_obs:
         return obs
-    z = (obs - stats.mean) / jnp.sqrt(stats.var + _VAR_EPS)
-    return jnp.clip(z, -cfg.obs_clip, cfg.obs_clip)
+    return jnp.clip(_standardise(stats, obs), -cfg.obs_clip, cfg.obs_clip)
 
 
 # ---- acting ---------------------------------------------------------------------------------
@@ -221,17 +232,20 @@ def init_agent(cfg: PPOConfig, network: ActorCritic, key: jax.Array, obs_size: i
     obs = jnp.zeros((obs_size,), jnp.float32)
     params = network.init(key, obs, network.zero_hidden()) if network.is_recurrent else network.init(key, obs)
     return AgentState(params=params, opt_state=make_optimizer(cfg).init(params), obs_stats=init_stats(obs_size),
-                      updates=jnp.zeros((), jnp.int32))
+                      return_stats=init_stats(1), updates=jnp.zeros((), jnp.int32))
 
 
 def _apply(cfg: PPOConfig, network: ActorCritic, agent_state: AgentState, obs: jax.Array, hidden):
-    """The network on normalised obs: (dist, value) or, recurrent, (dist, value, hidden)."""
+    """The network on normalised obs: (dist, value) or, recurrent, (dist, value, hidden); the
+    value in reward units (the critic's standardised output mapped back when normalize_returns)."""
     v.require((hidden is not None) == network.is_recurrent, "hidden",
               "must be given (a [..., recurrent_size] array) exactly when the network is recurrent")
     obs = normalize(cfg, agent_state.obs_stats, obs)
-    if network.is_recurrent:
-        return network.apply(agent_state.params, obs, hidden)
-    return network.apply(agent_state.params, obs)
+    dist, val, *hidden = network.apply(agent_state.params, obs, hidden) if network.is_recurrent \
+        else network.apply(agent_state.params, obs)
+    if cfg.normalize_returns:
+        val = _unstandardise(agent_state.return_stats, val[..., None])[..., 0]
+    return (dist, val, *hidden)
 
 
 def act(cfg: PPOConfig, network: ActorCritic, agent_state: AgentState, obs: jax.Array, key: jax.Array,
@@ -413,7 +427,8 @@ def update(cfg: PPOConfig, network: ActorCritic, agent_state: AgentState, transi
     minibatches [num_minibatches, n, ...], splitting axis 1, so every device computes the
     gradient of its share of a minibatch and XLA all-reduces them.
     Returns (agent_state, metrics): float32 [] policy_loss, value_loss, entropy, approx_kl,
-    clip_frac, grad_norm (before clipping; means over minibatch steps), explained_variance
+    clip_frac, grad_norm (before clipping; means over minibatch steps; value_loss in the
+    critic's standardised units when normalize_returns), explained_variance
     (of the returns by the rollout's values; 0 when the returns are constant) and nonfinite
     (1.0 if any loss, gradient or resulting parameter was NaN/inf).
     """
@@ -431,8 +446,20 @@ def update(cfg: PPOConfig, network: ActorCritic, agent_state: AgentState, transi
     mask = jnp.ones_like(t.reward) if policy_mask is None else policy_mask.astype(jnp.float32)
     if cfg.normalize_advantages:
         advantages = _normalize_advantages(advantages, mask)
+    # normalize_returns: the critic learns in standardised units. Its old predictions are the
+    # rollout's values standardised by the statistics that produced them (its raw outputs); the
+    # targets are standardised by the same statistics, or at the first update (no statistics
+    # yet) by the first batch's own. The statistics absorb the targets after the update.
+    return_stats = update_stats(agent_state.return_stats, returns[..., None])
+    old_values, targets = t.value, returns
+    if cfg.normalize_returns:
+        first = agent_state.return_stats.count == 0
+        target_stats = jax.tree.map(lambda fresh, old: jnp.where(first, fresh, old), return_stats,
+                                    agent_state.return_stats)
+        old_values = _standardise(agent_state.return_stats, t.value[..., None])[..., 0]
+        targets = _standardise(target_stats, returns[..., None])[..., 0]
     batch = LossBatch(obs=normalize(cfg, agent_state.obs_stats, t.obs), action=t.action, log_prob=t.log_prob,
-                      value=t.value, advantage=advantages, target=returns, policy_mask=mask)
+                      value=old_values, advantage=advantages, target=targets, policy_mask=mask)
     if network.is_recurrent:
         # env-major windows [B, T, ...]; the recurrence restarts at zeros after every done
         done = t.terminated + t.truncated
@@ -471,5 +498,8 @@ def update(cfg: PPOConfig, network: ActorCritic, agent_state: AgentState, transi
     metrics["explained_variance"] = jnp.where(returns_var > 0, 1.0 - (returns - t.value).var() / returns_var, 0.0)
 
     obs_stats = update_stats(agent_state.obs_stats, t.obs) if cfg.normalize_obs else agent_state.obs_stats
-    new_state = AgentState(params=params, opt_state=opt_state, obs_stats=obs_stats, updates=agent_state.updates + 1)
+    if not cfg.normalize_returns:
+        return_stats = agent_state.return_stats
+    new_state = AgentState(params=params, opt_state=opt_state, obs_stats=obs_stats, return_stats=return_stats,
+                           updates=agent_state.updates + 1)
     return new_state, jax.tree.map(lambda x: x.astype(jnp.float32), metrics)
