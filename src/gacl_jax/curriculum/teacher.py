@@ -46,8 +46,10 @@ class CurriculumConfig:
     teacher_network: "mlp" (ActorCritic over the flattened window) or "gru" (a GRU reads the
         window oldest to newest; an ActorCritic head reads its last state).
     teacher_gru_size: the GRU's state size.
-    teacher_mask_grounded: drop grounded slots from the teacher's policy loss (their task was
-        not the teacher's action); the critic still learns from them.
+    teacher_mask_grounded: drop grounded slots from the teacher's policy loss (on by default:
+        their task was not the teacher's action, so their regret says nothing of the sampled
+        latent stored in the buffer); the critic still learns from them, since grounding is part
+        of the teacher's environment.
     adaptive_epsilon: adapt epsilon by `adapt_epsilon`'s rule, epsilon_rate per outer step,
         within [epsilon_min, epsilon_max].
     plr_*, accel_*: the level buffer of plr, accel and gacl_plr (curriculum/plr.py documents
@@ -65,7 +67,7 @@ class CurriculumConfig:
     latent_bound: float = 3.0
     teacher_network: str = "mlp"
     teacher_gru_size: int = 64
-    teacher_mask_grounded: bool = False
+    teacher_mask_grounded: bool = True
     adaptive_epsilon: bool = False
     epsilon_min: float = 0.05
     epsilon_max: float = 0.75
