@@ -4,8 +4,9 @@
 
 Trains one nav VAE per setting (the product of the --sweep lists, each on top of the --set
 overrides and `VAEConfig`'s defaults) on the real maps of shared/data/barn/barn_train.npz minus
-`--held-out` maps (the split of tests/test_vae.py: permutation of numpy's default_rng(0)), plus
-the config's `synthetic_tasks` generated ones, and prints one line per setting:
+`--held-out` maps (the split of tests/test_vae.py: permutation of numpy's default_rng(0)), with
+what the config's `data` adds to them (`--set data=reference+generator extra_tasks=20000` for
+generated maps, `data=random` for CLUTR's random levels), and prints one line per setting:
 
     iou@t / iou_best@t*: obstacle IoU of the reconstructions (posterior mean, p > t) of the
         held-out maps, interior rows 1-28, pooled over the maps; t = vae.threshold, t* the best
@@ -142,7 +143,7 @@ def main(argv=None) -> list[dict]:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--set", nargs="*", default=[], metavar="FIELD=VALUE",
-                   help="VAEConfig overrides for every setting, e.g. steps=4000 synthetic_tasks=0")
+                   help="VAEConfig overrides for every setting, e.g. steps=4000 data=reference")
     p.add_argument("--sweep", action="append", default=[], metavar="FIELD=V1,V2",
                    help="a VAEConfig field and its values; several --sweep run their product")
     p.add_argument("--held-out", type=int, default=50, help="real maps held out of training")

@@ -115,7 +115,7 @@ def test_vae_quality_sweep(barn_npz, tmp_path, capsys):
     vq = scripts.load("vae_quality", "benchmarks")
     out = tmp_path / "vq.json"
     results = vq.main(["--set", "steps=2", "log_every=2", "widths=4/8", "hidden=16", "latent_dim=8", "batch_size=4",
-                       "kl_warmup_steps=0", "synthetic_tasks=4", "--sweep", "beta=0.5,0.05", "--prior", "4",
+                       "kl_warmup_steps=0", "data=reference+generator", "extra_tasks=4", "--sweep", "beta=0.5,0.05", "--prior", "4",
                        "--held-out", "4", "--data", str(barn_npz), "--json", str(out)])
     lines = [line for line in capsys.readouterr().out.splitlines() if line.startswith("beta=")]
     assert [line.split(":")[0] for line in lines] == ["beta=0.5", "beta=0.05"]

@@ -24,13 +24,13 @@ RADIUS = 2
 HELD_OUT = 50
 # The CPU quality run: small enough to train in well under a minute on two cores.
 QUICK = {"vae.widths": (16, 32, 64), "vae.hidden": 256, "vae.batch_size": 32, "vae.steps": 500,
-         "vae.log_every": 250, "vae.kl_warmup_steps": 200, "vae.beta": 0.3, "vae.synthetic_tasks": 0}
+         "vae.log_every": 250, "vae.kl_warmup_steps": 200, "vae.beta": 0.3, "vae.data": "reference"}
 # The slow quality run (~8 min on two idle cores): 20000 generated maps beside the 200 real ones
-# (192k draws, 10 passes over the set: see VAEConfig.synthetic_tasks).
+# (192k draws, 10 passes over the set: see VAEConfig.data).
 SLOW = {**QUICK, "vae.steps": 6000, "vae.log_every": 1000, "vae.kl_warmup_steps": 500, "vae.beta": 0.1,
-        "vae.synthetic_tasks": 20_000}
+        "vae.data": "reference+generator", "vae.extra_tasks": 20_000}
 TINY = {"vae.widths": (4, 8), "vae.hidden": 16, "vae.latent_dim": 8, "vae.batch_size": 4, "vae.steps": 3,
-        "vae.log_every": 3, "vae.kl_warmup_steps": 0, "vae.synthetic_tasks": 0}
+        "vae.log_every": 3, "vae.kl_warmup_steps": 0, "vae.data": "reference"}
 
 
 def np_solvable(grid, radius=RADIUS):
@@ -306,8 +306,8 @@ def test_bad_inputs(tiny, reference):
 
 
 @pytest.mark.parametrize("field,value", [("vae.latent_dim", 0), ("vae.widths", ()), ("vae.beta", -1.0),
-                                         ("vae.synthetic_tasks", -1), ("vae.threshold", 1.0), ("vae.learning_rate", float("nan")),
-                                         ("vae.iou_loss_weight", -1.0)])
+                                         ("vae.extra_tasks", -1), ("vae.data", "generator"), ("vae.threshold", 1.0),
+                                         ("vae.learning_rate", float("nan")), ("vae.iou_loss_weight", -1.0)])
 def test_config_validation(field, value):
     with pytest.raises(gj.ConfigError, match=field.replace(".", r"\.")):
         gj.Config().override({field: value})
@@ -411,7 +411,8 @@ def test_terrain_vae_decodes_valid_tasks():
 
 @pytest.mark.slow
 def test_terrain_vae_trains():
-    cfg = gj.Config(env="quadruped").override({**QUICK, "vae.steps": 300, "vae.synthetic_tasks": 200})
+    cfg = gj.Config(env="quadruped").override({**QUICK, "vae.steps": 300,
+                                                   "vae.data": "reference+generator", "vae.extra_tasks": 200})
     tasks = terrain.generate(jax.random.key(0), 64, cfg.terrain)
     params, curve = vae.train_vae(cfg, tasks, jax.random.key(1), return_curve=True)
     assert curve["recon"][-50:].mean() < 0.5 * curve["recon"][:10].mean()

@@ -51,7 +51,9 @@ class Config:
     quadruped: QuadrupedEnvConfig = QuadrupedEnvConfig()
     terrain: TerrainConfig = TerrainConfig()
     student: PPOConfig = PPOConfig(learning_rate=3e-4, update_epochs=5, gamma=0.99)
-    teacher: PPOConfig = PPOConfig(learning_rate=1e-4, update_epochs=10, gamma=0.99)
+    # the teacher's returns are discounted sums of regrets (hundreds of reward units at gamma
+    # 0.99): its critic learns them standardised (PPOConfig.normalize_returns)
+    teacher: PPOConfig = PPOConfig(learning_rate=1e-4, update_epochs=10, gamma=0.99, normalize_returns=True)
     vae: VAEConfig = VAEConfig()
     curriculum: CurriculumConfig = CurriculumConfig()
     physics: PhysicsRandomisation = PhysicsRandomisation()
@@ -237,18 +239,19 @@ def _tiny(env: str) -> Config:
     return Config(env=env, num_envs=4, rollout_steps=16, num_outer_steps=2,
                   curriculum=CurriculumConfig(teacher_horizon=2),
                   vae=VAEConfig(steps=20, batch_size=8, widths=(8, 16), hidden=32, kl_warmup_steps=5, log_every=10,
-                                synthetic_tasks=0),
+                                extra_tasks=64),
                   student=PPOConfig(learning_rate=3e-4, update_epochs=2, hidden_sizes=(32, 32)),
-                  teacher=PPOConfig(learning_rate=1e-4, update_epochs=2, hidden_sizes=(32, 32)))
+                  teacher=PPOConfig(learning_rate=1e-4, update_epochs=2, hidden_sizes=(32, 32), normalize_returns=True))
 
 
 def _quick(env: str) -> Config:
-    # nav: 200 outer steps (100 k student env steps) reach the goal on 59 % of held-out maps on a 2-core
-    # CPU in 6 minutes, where 40 reached none; a quadruped outer step costs 11x more there, so it keeps 40
+    # nav: 200 outer steps (100 k student env steps), enough for the student to reach goals on held-out
+    # maps within minutes of a laptop CPU (README); a quadruped outer step costs an order of magnitude
+    # more there, so it keeps 40
     return Config(env=env, num_envs=16, rollout_steps=32, num_outer_steps=200 if env == "nav" else 40,
                   curriculum=CurriculumConfig(teacher_horizon=4),
                   vae=VAEConfig(steps=1500, widths=(16, 32, 64), hidden=256, kl_warmup_steps=300, log_every=500,
-                                synthetic_tasks=5000),
+                                extra_tasks=5000),
                   student=PPOConfig(learning_rate=3e-4, update_epochs=5, hidden_sizes=(128, 128)))
 
 

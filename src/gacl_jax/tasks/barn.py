@@ -378,6 +378,20 @@ def generate(key: jax.Array, n: int, config: BarnConfig = _DEFAULT, *, return_gr
     return grids if return_grids else make_tasks(grids, robot_radius=radius)
 
 
+def random_grids(key: jax.Array, n: int, max_density: float = 0.5) -> jax.Array:
+    """n task-agnostic random maps, uint8 [n, 30, 30]: the walls of rows 0 and 29 (the map
+    format's), every other cell an obstacle independently with a probability drawn per map from
+    U(0, max_density); no smoothing, no solvability check. The "random levels" of CLUTR's task
+    VAE (Azad et al. 2023): they know the task format, not the generator of the test maps."""
+    v.positive("n", n, integer=True)
+    v.in_range("max_density", max_density, 0.0, 1.0)
+    k_density, k_cells = jax.random.split(key)
+    density = jax.random.uniform(k_density, (n, 1, 1), maxval=max_density)
+    cells = jax.random.uniform(k_cells, (n, GRID_SIZE, GRID_SIZE)) < density
+    walls = jnp.zeros((GRID_SIZE, 1), bool).at[jnp.array([0, GRID_SIZE - 1])].set(True)
+    return (cells | walls).astype(jnp.uint8)
+
+
 # ---- C-space, shortest paths ------------------------------------------------------------------
 
 

@@ -226,6 +226,21 @@ def generate(key: jax.Array, n: int, config: TerrainConfig = TerrainConfig(), le
     return jax.vmap(functools.partial(_generate_one, config=config))(jax.random.split(k_tasks, n), level)
 
 
+def random_terrain(key: jax.Array, n: int, config: TerrainConfig = TerrainConfig(), coarse: tuple = (8, 4)) -> TerrainTask:
+    """n task-agnostic random corridors: floor heights uniform in `floor_range` and gaps uniform
+    in [min_clearance, free_gap] on a coarse (8 x 4) grid, interpolated bilinearly onto the
+    task grid and made valid by `make_tasks`. The "random levels" of CLUTR's task VAE: they
+    know the task format and its limits, not `generate`'s features (ramps, bumps, beams)."""
+    v.positive("n", n, integer=True)
+    nx, ny = config.grid_shape
+    k_floor, k_gap = jax.random.split(key)
+    lo, hi = config.floor_range
+    floor = jax.random.uniform(k_floor, (n, *coarse), minval=lo, maxval=hi)
+    gap = jax.random.uniform(k_gap, (n, *coarse), minval=config.min_clearance, maxval=config.free_gap)
+    floor, gap = (jax.image.resize(x, (n, nx, ny), "linear") for x in (floor, gap))
+    return make_tasks(floor, floor + gap, config)
+
+
 def make_tasks(floor: jax.Array, ceiling: jax.Array, config: TerrainConfig = TerrainConfig()) -> TerrainTask:
     """Repair heightmaps into valid tasks (jittable; used on the VAE decoder's output).
 

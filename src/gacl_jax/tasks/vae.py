@@ -34,6 +34,7 @@ from gacl_jax import validation as v
 from gacl_jax.tasks import barn, terrain
 
 ENVS = ("nav", "quadruped")
+DATA = ("auto", "reference", "random", "reference+generator")
 REPLACED_SHARE_LIMIT = 0.2  # replaced_share_warning warns above this share of decodes
 _CLEAR_COST = 1000.0  # repair: cost of clearing one obstacle cell, in path steps
 _CHECKPOINT_FORMAT = "gacl_jax.task_vae/1"
@@ -56,15 +57,20 @@ class VAEConfig:
       Held-out IoU is the same for beta in [0.01, 0.1] (the decoder, not the KL, limits it) and
       falls above (0.3: -0.01, 1.0: -0.05); of those, 0.1 has the smallest KL (78 nats a map vs
       126 at 0.01), with prior decodes as often solvable before repair (0.94 vs 0.96).
-    synthetic_tasks: tasks of the project's generator (`barn.generate` / `terrain.generate`,
-      whose statistics match the real maps) added to the training set. The VAE memorises a
-      set it passes over too often (2000 steps of 32, held-out IoU at the best threshold: 200
-      real maps alone, 320 passes: 0.27, the training maps 0.66; + 500 generated, 91 passes:
-      0.34; + 5000 or 20000, 12 or 3 passes: 0.39). The default, 20000 (72 MB of float32
-      images; at the default 20000 steps of 64 that is 65 passes where 5000 meant 250), is the
-      largest set measured (6000 steps of 32 with it: held-out IoU 0.42); more, e.g. 100000 for
-      13 passes, is untested at full size. Scale it with steps * batch_size (the quick preset
-      keeps 5000).
+    data: what the VAE trains on.
+      "auto" (default): "random" for clutr, "reference" for every other method.
+      "reference": the reference set T_real alone, mirrored by the task's symmetries at every
+        step (`_mirror`): the paper's setting, in which the test generator stays unknown.
+      "random": `extra_tasks` task-agnostic random levels (`barn.random_grids`,
+        `terrain.random_terrain`) and not T_real: CLUTR's setting (its VAE trains on random
+        levels of the env's format, so CLUTR sees no real task).
+      "reference+generator": T_real plus `extra_tasks` tasks of the library's own generator
+        (`barn.generate` / `terrain.generate`). That generator makes the held-out test tasks, so
+        a VAE trained this way knows the test distribution: for VAE studies only, never for a
+        method comparison.
+    extra_tasks: how many random levels or generator tasks "random" and "reference+generator"
+      add (unused by "reference"). A small set is memorised when passed over many times
+      (benchmarks/vae_quality.py measures held-out reconstruction).
     threshold: a decoded nav cell is an obstacle where its probability exceeds this. 0.3
       maximised held-out IoU in every run of the study (best of a 0.05 grid: 0.25-0.3; 6000
       steps: IoU 0.416 at 0.3, 0.383 at 0.4) and brings the prior decodes' D_nav nearest the
@@ -90,7 +96,8 @@ class VAEConfig:
     learning_rate: float = 1e-3
     beta: float = 0.1
     kl_warmup_steps: int = 2_000
-    synthetic_tasks: int = 20_000
+    data: str = "auto"
+    extra_tasks: int = 20_000
     threshold: float = 0.3
     log_every: int = 1_000
     floor_scale: float = 0.5
@@ -111,8 +118,11 @@ class VAEConfig:
         v.non_negative("vae.beta", self.beta)
         v.require(isinstance(self.kl_warmup_steps, int) and self.kl_warmup_steps >= 0, "vae.kl_warmup_steps",
                   f"must be an integer >= 0, got {self.kl_warmup_steps!r}")
-        v.require(isinstance(self.synthetic_tasks, int) and self.synthetic_tasks >= 0, "vae.synthetic_tasks",
-                  f"must be an integer >= 0, got {self.synthetic_tasks!r}")
+        v.one_of("vae.data", self.data, DATA)
+        v.require(isinstance(self.extra_tasks, int) and self.extra_tasks >= 0, "vae.extra_tasks",
+                  f"must be an integer >= 0, got {self.extra_tasks!r}")
+        v.require(self.extra_tasks > 0 or self.data in ("auto", "reference"), "vae.extra_tasks",
+                  f"must be > 0 with vae.data = {self.data!r} (the number of tasks it trains on)")
         v.require(isinstance(self.threshold, float) and 0.0 < self.threshold < 1.0, "vae.threshold",
                   f"must be a float in (0, 1), got {self.threshold!r}")
         v.non_negative("vae.iou_loss_weight", self.iou_loss_weight)
@@ -330,7 +340,8 @@ def soft_jaccard_loss(logits, target):
 def train_vae(cfg, tasks, key, *, verbose: bool = False, return_curve: bool = False):
     """Train the VAE on `tasks` (a NavTask / TerrainTask batch [n]) for `cfg.vae.steps` adam steps.
 
-    The training set is `tasks` plus `synthetic_tasks` generated ones. Each step draws
+    The training set is `training_data(cfg)`'s: `tasks` (the reference set), random levels, or
+    both with generator tasks (see VAEConfig.data). Each step draws
     `batch_size` tasks uniformly, mirrors them by the task's symmetries (`_mirror`) and
     minimises reconstruction NLL + beta * KL (beta warmed up over `kl_warmup_steps`). Steps run
     in jitted chunks of `log_every` (a `lax.scan` on accelerators; see `_train_chunk` for the
@@ -341,10 +352,8 @@ def train_vae(cfg, tasks, key, *, verbose: bool = False, return_curve: bool = Fa
     """
     _check_tasks(cfg, tasks)
     vc = cfg.vae
-    init_key, loop_key, synthetic_key = jax.random.split(key, 3)
-    data = _channels(cfg, tasks)
-    if vc.synthetic_tasks:
-        data = jnp.concatenate([data, _generated_channels(cfg, synthetic_key, vc.synthetic_tasks)])
+    init_key, loop_key, data_key = jax.random.split(key, 3)
+    data = _training_images(cfg, tasks, data_key)
     params = init_params(cfg, init_key)
     carry = (params, jax.jit(_optimizer(cfg).init)(params), jnp.int32(0))
     keys = jax.random.split(loop_key, vc.steps)
@@ -361,11 +370,28 @@ def train_vae(cfg, tasks, key, *, verbose: bool = False, return_curve: bool = Fa
     return (carry[0], curve) if return_curve else carry[0]
 
 
-def _generated_channels(cfg, key, n):
-    """Images [n, H, W, C] of n tasks from the env's generator."""
-    if cfg.env == "nav":
-        return barn.generate(key, n, cfg.barn, return_grids=True).astype(jnp.float32)[..., None]
-    return _channels(cfg, terrain.generate(key, n, cfg.terrain))
+def training_data(cfg) -> str:
+    """What the VAE of `cfg` trains on: cfg.vae.data with "auto" resolved by cfg.method."""
+    if cfg.vae.data != "auto":
+        return cfg.vae.data
+    return "random" if cfg.method == "clutr" else "reference"
+
+
+def _training_images(cfg, reference, key) -> jax.Array:
+    """The VAE's training images [n, H, W, C] (see VAEConfig.data)."""
+    data, n = training_data(cfg), cfg.vae.extra_tasks
+    if data == "random":
+        if cfg.env == "nav":
+            return barn.random_grids(key, n).astype(jnp.float32)[..., None]
+        return _channels(cfg, terrain.random_terrain(key, n, cfg.terrain))
+    images = _channels(cfg, reference)
+    if data == "reference+generator":
+        if cfg.env == "nav":
+            generated = barn.generate(key, n, cfg.barn, return_grids=True).astype(jnp.float32)[..., None]
+        else:
+            generated = _channels(cfg, terrain.generate(key, n, cfg.terrain))
+        images = jnp.concatenate([images, generated])
+    return images
 
 
 def _optimizer(cfg):
@@ -629,7 +655,7 @@ def replaced_share_warning(stats, limit: float = REPLACED_SHARE_LIMIT) -> float:
 def _meta(cfg) -> dict[str, Any]:
     lay = _layout(cfg)
     return {"format": _CHECKPOINT_FORMAT, "env": cfg.env, "grid_shape": list(lay.shape),
-            "vae": dataclasses.asdict(cfg.vae)}
+            "vae": dataclasses.asdict(cfg.vae), "data": training_data(cfg)}
 
 
 def save_vae(path, cfg, params) -> pathlib.Path:
@@ -681,9 +707,11 @@ def load_vae(path, cfg):
 
 
 def _cache_name(cfg, tasks, key) -> str:
-    """A folder name that changes with the env, the VAE config, the training data and the key."""
+    """A folder name that changes with the env, the VAE config, the training data (the reference
+    set, what `training_data` adds to it and the generators' configs) and the key."""
     h = hashlib.sha256(json.dumps(_meta(cfg), sort_keys=True).encode())
     h.update(np.ascontiguousarray(np.asarray(_channels(cfg, tasks), np.float32)).tobytes())
+    h.update(json.dumps([dataclasses.asdict(cfg.barn), dataclasses.asdict(cfg.terrain)], sort_keys=True).encode())
     k = jax.random.key_data(key) if jnp.issubdtype(key.dtype, jax.dtypes.prng_key) else key
     h.update(np.asarray(k).tobytes())
     return f"vae_{cfg.env}_{h.hexdigest()[:16]}"
