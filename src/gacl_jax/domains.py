@@ -74,9 +74,10 @@ class Domain:
 
 
 def make_env(cfg: Config) -> envs.Env:
-    """The env of `cfg.env` with its config sections."""
+    """The env of `cfg.env` with its config sections (its task generator's too: cfg.barn or
+    cfg.terrain, so that `sample_target_tasks`, dr and the held-out tasks follow them)."""
     if cfg.env == "nav":
-        return envs.make("nav", cfg.nav)
+        return envs.make("nav", cfg.nav, barn_config=cfg.barn)
     return envs.make("quadruped", cfg.quadruped, terrain_config=cfg.terrain)
 
 

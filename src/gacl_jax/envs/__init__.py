@@ -9,7 +9,8 @@ ENV_NAMES = ("nav", "quadruped")
 
 def make(name: str, config=None, **kwargs) -> Env:
     """Build an environment by name; `config` is its env config (defaults when None); other
-    keyword arguments go to the env (the quadruped takes `terrain_config`)."""
+    keyword arguments go to the env (nav takes `barn_config`, the quadruped `terrain_config`:
+    the generator of their `sample_target_tasks`)."""
     if name == "nav":
         from gacl_jax.envs.navigation import NavEnv
 

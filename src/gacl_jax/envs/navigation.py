@@ -188,9 +188,12 @@ class NavEnv:
 
     action_size = 2
 
-    def __init__(self, config: NavEnvConfig | None = None):
+    def __init__(self, config: NavEnvConfig | None = None, barn_config: barn.BarnConfig | None = None):
         self.config = config = NavEnvConfig() if config is None else config
         v.require(isinstance(config, NavEnvConfig), "nav", f"must be a NavEnvConfig, got {type(config).__name__}")
+        self.barn_config = barn.BarnConfig() if barn_config is None else barn_config
+        v.require(isinstance(self.barn_config, barn.BarnConfig), "barn",
+                  f"must be a BarnConfig, got {type(self.barn_config).__name__}")
         self.layout = layout = _Layout.build(config.hfield_upsample)
         self.mj_model = _build_model(layout, config.control_dt / config.substeps)
         chassis = mujoco.mj_name2id(self.mj_model, mujoco.mjtObj.mjOBJ_GEOM, "chassis_collision")
@@ -442,10 +445,8 @@ class NavEnv:
         return jnp.float32(low), high.astype(jnp.float32)
 
     def sample_target_tasks(self, key: jax.Array, n: int) -> barn.NavTask:
-        """`n` BARN-style tasks from the map generator (leading axis n)."""
-        from gacl_jax.tasks.barn import generate
-
-        return generate(key, n)
+        """`n` BARN-style tasks from the map generator with this env's `barn_config` (leading axis n)."""
+        return barn.generate(key, n, self.barn_config)
 
     def render(self, states_or_data, task: barn.NavTask, *, width: int = 640, height: int = 480,
                camera: mujoco.MjvCamera | str | None = None) -> np.ndarray:

@@ -1,0 +1,97 @@
+"""The experimental protocol's fidelity: what each method's task VAE sees, and that the target
+task generators (dr, the held-out tasks) follow the config."""
+import jax
+import numpy as np
+import pytest
+from hypothesis import given, settings, strategies as st
+
+import gacl_jax as gj
+from gacl_jax import domains
+from gacl_jax.evaluate import held_out_tasks
+from gacl_jax.tasks import barn, terrain, vae
+
+
+@pytest.mark.parametrize("method, data", [("gacl", "reference"), ("gacl_no_grounding", "reference"),
+                                          ("gacl_no_task", "reference"), ("gacl_no_performance", "reference"),
+                                          ("plr", "reference"), ("accel", "reference"), ("gacl_plr", "reference"),
+                                          ("clutr", "random")])
+def test_auto_vae_data_never_knows_the_generator(method, data):
+    assert vae.training_data(gj.Config(method=method)) == data
+    assert vae.training_data(gj.Config(method=method).override({"vae.data": "reference+generator"})) \
+        == "reference+generator"
+
+
+def test_reference_only_needs_no_extra_tasks_but_the_others_do():
+    gj.Config().override({"vae.data": "reference", "vae.extra_tasks": 0})
+    for data in ("random", "reference+generator"):
+        with pytest.raises(gj.ConfigError, match=r"^vae\.extra_tasks:.*must be > 0"):
+            gj.Config().override({"vae.data": data, "vae.extra_tasks": 0})
+
+
+@pytest.mark.parametrize("env", ["nav", "quadruped"])
+def test_training_images_follow_vae_data(env):
+    cfg = gj.Config.preset(env, "tiny", reference_size=4).override({"vae.extra_tasks": 6})
+    reference = domains.make(cfg).reference
+    images = {data: np.asarray(vae._training_images(cfg.override({"vae.data": data}), reference, jax.random.key(0)))
+              for data in ("reference", "random", "reference+generator")}
+    ref = np.asarray(vae._channels(cfg, reference))
+    np.testing.assert_array_equal(images["reference"], ref)
+    assert images["random"].shape == (6,) + ref.shape[1:]
+    # no random level is a reference task, and the generator's tasks come after the reference set
+    assert not any(np.array_equal(r, x) for r in images["random"] for x in ref)
+    np.testing.assert_array_equal(images["reference+generator"][:len(ref)], ref)
+    assert images["reference+generator"].shape == (len(ref) + 6,) + ref.shape[1:]
+
+
+def test_vae_cache_tells_clutr_and_gacl_apart():
+    gacl = gj.Config.preset("nav", "tiny", reference_size=4)
+    clutr = gacl.replace(method="clutr")
+    reference = domains.make(gacl).reference
+    key = jax.random.key(0)
+    assert vae._cache_name(gacl, reference, key) != vae._cache_name(clutr, reference, key)
+    assert vae._cache_name(gacl, reference, key) == vae._cache_name(gacl.replace(method="gacl_no_task"), reference, key)
+
+
+@settings(max_examples=20, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1), max_density=st.floats(0.0, 1.0))
+def test_random_grids_have_walls_and_bounded_density(seed, max_density):
+    grids = np.asarray(barn.random_grids(jax.random.key(seed), 8, max_density))
+    assert grids.shape == (8, barn.GRID_SIZE, barn.GRID_SIZE) and grids.dtype == np.uint8
+    assert set(np.unique(grids)) <= {0, 1}
+    assert np.all(grids[:, [0, -1]] == 1)
+    interior = grids[:, 1:-1]
+    # each map's density is drawn below max_density; allow binomial noise over 840 cells
+    assert np.all(interior.mean((1, 2)) <= max_density + 4 * np.sqrt(0.25 / interior[0].size))
+
+
+def test_random_terrain_is_valid_and_unlike_the_generator():
+    cfg = terrain.TerrainConfig()
+    tasks = terrain.random_terrain(jax.random.key(0), 16, cfg)
+    terrain.check_heightmaps(np.asarray(tasks.floor), np.asarray(tasks.ceiling), cfg)
+    gap = np.asarray(tasks.ceiling - tasks.floor)
+    x, _ = terrain.grid_xy(cfg)
+    field = np.asarray(x) >= cfg.start_area
+    # random relief everywhere past the start area, where the generator's level-0 corridors are flat
+    assert np.asarray(tasks.floor)[:, field].std() > 0.05 and gap[:, field].std() > 0.05
+
+
+def test_nav_target_tasks_follow_cfg_barn():
+    """dr and the held-out maps draw from cfg.barn's generator, not the default one."""
+    default = gj.Config.preset("nav", "tiny", reference_size=4)
+    sparser = default.override({"barn.fill_probabilities": (0.1,)})
+    key = jax.random.PRNGKey(domains.HELD_OUT_SEED)
+    a = np.asarray(domains.make(default).env.sample_target_tasks(key, 4).grid)
+    b = np.asarray(domains.make(sparser).env.sample_target_tasks(key, 4).grid)
+    assert b[:, 1:-1].mean() < a[:, 1:-1].mean() - 0.03
+    np.testing.assert_array_equal(b, np.asarray(barn.generate(key, 4, sparser.barn, return_grids=True)))
+    held = np.asarray(held_out_tasks(sparser, 4).grid)  # those maps, less any that is also a reference map
+    assert len(held) >= 1 and all(any(np.array_equal(h, x) for x in b) for h in held)
+
+
+def test_quadruped_target_tasks_follow_cfg_terrain():
+    default = gj.Config.preset("quadruped", "tiny", reference_size=4)
+    changed = default.override({"terrain.bump_height": 0.05, "terrain.num_beams": 0})
+    a = held_out_tasks(default, 4, level=1.0)
+    b = held_out_tasks(changed, 4, level=1.0)
+    assert not np.array_equal(np.asarray(a.floor), np.asarray(b.floor))
+    assert float(np.max(np.asarray(b.ceiling - b.floor))) <= changed.terrain.free_gap + 1e-6
