@@ -6,8 +6,8 @@ that dies half-way leaves the previous checkpoint untouched (a failed save raise
 `keep` > 1 keeps older steps as well. After orbax commits a step, `save` writes the SHA-256 of
 every file in it to `checksums.sha256` there: a step is complete only once that file exists,
 and every restore checks it first, so a truncated, overwritten or bit-flipped file is a
-`CheckpointError` naming the file, never a silent load. `restore_newest_good` falls back to the
-newest step that passes. Steps only grow: saving a step at or below the newest one is an error,
+`CheckpointError` naming the file, never a silent load. `newest_good` finds the newest
+step that passes. Steps only grow: saving a step at or below the newest one is an error,
 never a silent skip (orbax's default). A checkpoint folder holds the train state (a pytree of
 arrays) and JSON metadata (the resolved config, the package version, the step).
 """
@@ -52,8 +52,9 @@ def _manager(directory: str | os.PathLike, keep: int = 3, create: bool = True) -
     return ocp.CheckpointManager(path, options=options)
 
 
-def _orbax_steps(directory: str | os.PathLike) -> list[int]:
-    """Every step orbax committed in `directory`, with or without its checksum file."""
+def committed_steps(directory: str | os.PathLike) -> list[int]:
+    """Every step orbax committed in `directory`, oldest first, complete or not (`steps`: those
+    whose checksums were written too)."""
     path = pathlib.Path(directory)
     if not path.is_dir():
         return []
@@ -74,7 +75,7 @@ def save(directory: str | os.PathLike, step: int, state: Any, metadata: dict | N
     path = pathlib.Path(directory)
     lead = jax.process_index() == 0
     if lead:
-        for s in _orbax_steps(path):
+        for s in committed_steps(path):
             if s >= step and not (path / str(s) / CHECKSUM_FILE).exists():
                 shutil.rmtree(path / str(s))
     try:
@@ -91,7 +92,7 @@ def save(directory: str | os.PathLike, step: int, state: Any, metadata: dict | N
     except CheckpointError:
         raise
     except Exception as e:  # orbax and the file system raise many types
-        raise CheckpointError(f"saving checkpoint step {step} in {directory} failed ({type(e).__name__}: {e}); "
+        raise CheckpointError(f"saving checkpoint step {step} in {directory} failed ({type(e).__name__}: {_one_line(e)}); "
                               f"the checkpoints saved there before it are intact") from e
 
 
@@ -161,7 +162,7 @@ def steps(directory: str | os.PathLike) -> list[int]:
     """The complete checkpoints in `directory` (saved and their checksums written), oldest
     first ([] if there are none); `restore` verifies the data."""
     path = pathlib.Path(directory)
-    return [s for s in _orbax_steps(path) if (path / str(s) / CHECKSUM_FILE).exists()]
+    return [s for s in committed_steps(path) if (path / str(s) / CHECKSUM_FILE).exists()]
 
 
 def restore_metadata(directory: str | os.PathLike, step: int | None = None) -> dict:
@@ -172,7 +173,7 @@ def restore_metadata(directory: str | os.PathLike, step: int | None = None) -> d
         with _quiet(), _manager(directory, create=False) as mngr:
             return dict(mngr.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))["meta"])
     except Exception as e:  # orbax raises many types for damaged folders
-        raise CheckpointError(f"checkpoint {directory} step {step}: metadata unreadable ({type(e).__name__}: {e})") from e
+        raise CheckpointError(f"checkpoint {directory} step {step}: metadata unreadable ({type(e).__name__}: {_one_line(e)})") from e
 
 
 def restore(directory: str | os.PathLike, template: Any, step: int | None = None) -> tuple[Any, dict]:
@@ -188,20 +189,18 @@ def restore(directory: str | os.PathLike, template: Any, step: int | None = None
     return _restore(directory, template, step)
 
 
-def restore_newest_good(directory: str | os.PathLike, template: Any) -> tuple[Any, dict, list[tuple[int, str]]]:
-    """(state, metadata, skipped) of the newest checkpoint in `directory` that passes its
-    checksums; `skipped`: (step, why) of each newer one that did not (damaged, or its save
-    did not finish), newest first. `CheckpointError` when none passes, or when the first that
-    passes does not fit `template` (a checkpoint of another config is no reason to go back)."""
+def newest_good(directory: str | os.PathLike) -> tuple[int, list[tuple[int, str]]]:
+    """(step, skipped): the newest checkpoint in `directory` that passes its checksums, and
+    (step, why) of each newer one that did not (damaged, or its save did not finish), newest
+    first. `CheckpointError` when none passes."""
     skipped = []
-    for step in reversed(_orbax_steps(directory)):
+    for step in reversed(committed_steps(directory)):
         try:
             verify(directory, step)
         except CheckpointError as e:
             skipped.append((step, str(e)))
             continue
-        state, meta = _restore(directory, template, step)
-        return state, meta, skipped
+        return step, skipped
     if not skipped:
         raise CheckpointError(f"checkpoint folder {directory} holds no complete checkpoint")
     raise CheckpointError(f"no checkpoint in {directory} passes its checksums: "
@@ -223,7 +222,7 @@ def set_aside(directory: str | os.PathLike, step: int) -> pathlib.Path:
 def discard_after(directory: str | os.PathLike, step: int) -> list[int]:
     """Delete every checkpoint above `step` in `directory` (complete or not); returns their steps."""
     path = pathlib.Path(directory)
-    gone = [s for s in _orbax_steps(path) if s > step]
+    gone = [s for s in committed_steps(path) if s > step]
     for s in gone:
         shutil.rmtree(path / str(s))
     return gone
@@ -240,11 +239,15 @@ def _restore(directory, template, step):
                 state=ocp.args.PyTreeRestore(item=abstract, restore_args=as_stored), meta=ocp.args.JsonRestore()))
     except Exception as e:
         raise CheckpointError(
-            f"checkpoint {directory} step {step} cannot be restored: {type(e).__name__}: {e}. "
+            f"checkpoint {directory} step {step} cannot be restored: {type(e).__name__}: {_one_line(e)}. "
             "It may be damaged or written by a run with another config.") from e
     state = out["state"]
     _check_matches(template, state, directory, step)
     return state, dict(out["meta"])
+
+
+def _one_line(error: Exception) -> str:
+    return " ".join(str(error).split())
 
 
 def _pick_step(directory, step):

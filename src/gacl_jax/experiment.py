@@ -8,16 +8,34 @@ and TensorBoard; every `checkpoint_every` chunks and at the end, an atomic orbax
 `resume(out_dir)` continues a stopped run from its newest checkpoint and ends with the same
 result as a run that was never stopped.
 
+A run folder survives kills and damage: every file is written atomically (a temporary file
+renamed over it) or appended to (metrics.csv, whose rows past the resumed checkpoint, a torn
+last line included, are dropped on resume); checkpoints carry checksums and a resume falls
+back to the newest one that passes, setting the others aside as `<step>.damaged`; `policy/`
+catches up with the checkpoint a resume starts from. config.json is checked whole, the
+reference set is copied into the folder and checked by its hash, and a run or resume holds the
+folder's lock (run.lock) throughout.
+
 Sweeps: `sweep={'field': 'curriculum.epsilon', 'values': [0.1, 0.25, 0.5]}` (a field of
 `train.SWEEPABLE`) trains values x seeds runs in one vmapped program; metrics.csv gets a
 `sweep_value` column, and `sweep_summary.json` the final step's mean and std over seeds per value.
 """
 from __future__ import annotations
 
+import contextlib
 import csv
+import dataclasses
+import datetime
+import fcntl
+import hashlib
+import importlib.metadata
+import io
 import json
 import math
+import os
 import pathlib
+import socket
+import subprocess
 import sys
 import time
 from typing import Any
@@ -28,6 +46,7 @@ import numpy as np
 import gacl_jax
 from gacl_jax import checkpoint
 from gacl_jax.config import Config
+from gacl_jax.validation import ConfigError
 from gacl_jax.train import check_hparams, make_train, sweep_field
 from gacl_jax.validation import require
 
@@ -37,6 +56,9 @@ CHECKPOINT_DIR = "checkpoints"
 SNAPSHOT_DIR = "snapshots"
 POLICY_DIR = "policy"
 SWEEP_FILE = "sweep_summary.json"
+REFERENCE_FILE = "reference.npz"
+LOCK_FILE = "run.lock"
+RECORDED_PACKAGES = ("jaxlib", "mujoco", "mujoco-mjx", "flax", "optax", "brax", "orbax-checkpoint", "numpy")
 PROGRESS_KEYS = ("student/return", "student/success", "difficulty", "regret")
 
 
@@ -44,19 +66,146 @@ class NonFiniteError(RuntimeError):
     """Training produced NaN or inf; the last good checkpoint stays in the run folder."""
 
 
+class RunFolderError(ValueError):
+    """A run folder's files are incomplete, damaged or do not match each other."""
+
+
+class RunInUseError(RuntimeError):
+    """Another process holds the run folder's lock (it is training or resuming there)."""
+
+
+# the fields of config.json that a resume reads: (types, what a value must satisfy)
+RECORD_FIELDS = {"config": (dict,), "version": (str,), "seeds": (int,), "seed": (int,), "chunk": (int,),
+                 "checkpoint_every": (int,), "reference": (str, type(None)), "reference_sha256": (str, type(None)),
+                 "sweep": (dict, type(None))}
+
+
 def save_run_config(out_dir: pathlib.Path, cfg: Config, seeds: int, seed: int, chunk: int,
-                    checkpoint_every: int, reference: str | None, sweep: dict | None = None) -> None:
+                    checkpoint_every: int, reference: str | None, sweep: dict | None = None,
+                    reference_sha256: str | None = None) -> None:
+    """config.json (atomically): what a resume needs (RECORD_FIELDS), plus the versions of the
+    packages and the git commit the run was made with (None where unknown)."""
     record = {"config": cfg.to_dict(), "version": gacl_jax.__version__, "seeds": seeds, "seed": seed,
-              "chunk": chunk, "checkpoint_every": checkpoint_every, "reference": reference, "sweep": sweep,
-              "jax": jax.__version__, "backend": jax.default_backend()}
-    (out_dir / CONFIG_FILE).write_text(json.dumps(record, indent=2, sort_keys=True))
+              "chunk": chunk, "checkpoint_every": checkpoint_every, "reference": reference,
+              "reference_sha256": reference_sha256, "sweep": sweep, "jax": jax.__version__,
+              "backend": jax.default_backend(), "packages": _package_versions(), "git": _git_commit()}
+    checkpoint.write_atomic(out_dir / CONFIG_FILE, json.dumps(record, indent=2, sort_keys=True).encode())
+
+
+def _package_versions() -> dict[str, str | None]:
+    versions = {}
+    for name in RECORDED_PACKAGES:
+        try:
+            versions[name] = importlib.metadata.version(name)
+        except importlib.metadata.PackageNotFoundError:
+            versions[name] = None
+    return versions
+
+
+def _git_commit() -> dict | None:
+    """{'commit', 'dirty'} of the git checkout the package is imported from; None outside one
+    (an installed package, no git)."""
+    here = pathlib.Path(__file__).resolve()
+    try:
+        def git(*args):
+            return subprocess.run(["git", "-C", str(here.parent), *args], capture_output=True, text=True,
+                                  timeout=10, check=True).stdout
+
+        git("ls-files", "--error-unmatch", here.name)  # the package's own file is tracked there
+        commit = git("rev-parse", "HEAD").strip()
+        dirty = bool(git("status", "--porcelain", "--untracked-files=no").strip())
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return {"commit": commit, "dirty": dirty}
 
 
 def load_run_config(out_dir: str | pathlib.Path) -> dict:
+    """config.json of the run in `out_dir`, checked whole: FileNotFoundError without one;
+    RunFolderError naming the file and the field when it is not JSON, lacks a field of
+    RECORD_FIELDS or of the config (a saved config is complete: nothing falls back to a
+    default), or holds a value that a new run could not have written."""
     path = pathlib.Path(out_dir) / CONFIG_FILE
     if not path.exists():
         raise FileNotFoundError(f"{path} not found: not a gacl-jax run folder")
-    return json.loads(path.read_text())
+    try:
+        record = json.loads(path.read_text())
+    except (ValueError, UnicodeDecodeError) as e:
+        raise RunFolderError(f"{path}: not valid JSON ({e})") from None
+    if not isinstance(record, dict):
+        raise RunFolderError(f"{path}: expected a JSON object, got {type(record).__name__}")
+    for name, types in RECORD_FIELDS.items():
+        if name not in record:
+            raise RunFolderError(f"{path}: field '{name}' is missing (a saved config.json is complete)")
+        if not isinstance(record[name], types) or isinstance(record[name], bool):
+            raise RunFolderError(f"{path}: {name}: expected {' or '.join(t.__name__ for t in types)}, "
+                                 f"got {record[name]!r}")
+    for name in ("seeds", "chunk", "checkpoint_every"):
+        if record[name] < 1:
+            raise RunFolderError(f"{path}: {name}: must be >= 1, got {record[name]}")
+    if (record["reference"] is None) != (record["reference_sha256"] is None):
+        raise RunFolderError(f"{path}: reference and reference_sha256 go together")
+    missing = _missing_fields(Config, record["config"], "config.")
+    if missing:
+        raise RunFolderError(f"{path}: {', '.join(missing)} missing (a saved config is complete; nothing takes "
+                             "a default)")
+    try:
+        cfg = Config.from_dict(record["config"])
+        if record["sweep"] is not None:
+            if check_sweep(cfg, record["sweep"]) != record["sweep"]:
+                raise ConfigError(f"sweep: not as a run writes it: {record['sweep']}")
+    except (ConfigError, KeyError, TypeError) as e:
+        raise RunFolderError(f"{path}: {e}") from None
+    return record
+
+
+def _missing_fields(cls, d: dict, prefix: str) -> list[str]:
+    """The dotted fields of dataclass `cls` (sections included) that the dict `d` lacks."""
+    missing = []
+    for f in dataclasses.fields(cls):
+        if f.name not in d:
+            missing.append(prefix + f.name)
+        elif isinstance(d[f.name], dict) and dataclasses.is_dataclass(f.default):
+            missing += _missing_fields(type(f.default), d[f.name], f"{prefix}{f.name}.")
+    return missing
+
+
+@contextlib.contextmanager
+def lock_run(out_dir: str | pathlib.Path):
+    """Hold the run folder's lock (an exclusive `fcntl.flock` on run.lock, which the operating
+    system releases when the holder ends, killed or not: a lock is never stale) for the block;
+    RunInUseError naming the holder's pid, host and start time when another process holds it."""
+    path = pathlib.Path(out_dir) / LOCK_FILE
+    fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        holder = os.pread(fd, 4096, 0).decode(errors="replace").strip() or "another process"
+        os.close(fd)
+        raise RunInUseError(f"{pathlib.Path(out_dir)} is in use by {holder}: wait until it ends or stop it, "
+                            "then resume") from None
+    try:
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, f"pid {os.getpid()} on host {socket.gethostname()} since "
+                      f"{datetime.datetime.now().isoformat(timespec='seconds')}\n".encode(), 0)
+        yield
+    finally:
+        os.close(fd)  # releases the lock
+
+
+def _lead_lock(out: pathlib.Path):
+    """The run folder's lock in the first process (under jax.distributed every process runs the
+    loop; the first writes the run's files)."""
+    return lock_run(out) if jax.process_index() == 0 else contextlib.nullcontext()
+
+
+def tasks_sha256(tasks: Any) -> str:
+    """SHA-256 of a task batch's arrays (their paths in the pytree, dtypes, shapes and bytes)."""
+    h = hashlib.sha256()
+    for path, leaf in jax.tree_util.tree_flatten_with_path(jax.device_get(tasks))[0]:
+        a = np.ascontiguousarray(leaf)
+        h.update(f"{jax.tree_util.keystr(path)}:{a.dtype.str}:{a.shape};".encode())
+        h.update(a.tobytes())
+    return h.hexdigest()
 
 
 def run(cfg: Config, out_dir: str | pathlib.Path, seeds: int = 1, seed: int = 0, chunk: int = 10,
@@ -75,29 +224,104 @@ def run(cfg: Config, out_dir: str | pathlib.Path, seeds: int = 1, seed: int = 0,
     """
     out = pathlib.Path(out_dir)
     sweep = check_sweep(cfg, sweep)
-    if checkpoint.steps(out / CHECKPOINT_DIR):
-        raise FileExistsError(f"{out} already holds a run with checkpoints: continue it with resume / --resume, "
-                              "or train into a new folder")
+    if reference is None and reference_path is not None:
+        from gacl_jax.tasks.reference import load_reference
+
+        reference = load_reference(reference_path)
+    _check_new_folder(out)
     out.mkdir(parents=True, exist_ok=True)
-    save_run_config(out, cfg, seeds, seed, chunk, checkpoint_every, reference_path, sweep)
-    (out / METRICS_FILE).unlink(missing_ok=True)
-    return _loop(cfg, out, seeds, seed, chunk, checkpoint_every, reference, progress, tensorboard,
-                 start_state=None, stop_after_chunks=stop_after_chunks, time_limit=time_limit, sweep=sweep)
+    with _lead_lock(out):
+        _check_new_folder(out, LOCK_FILE)  # another run may have started there meanwhile
+        digest = None
+        if reference is not None:
+            digest = tasks_sha256(reference)
+            if reference_path is not None and jax.process_index() == 0:
+                checkpoint.write_atomic(out / REFERENCE_FILE, pathlib.Path(reference_path).read_bytes())
+        if jax.process_index() == 0:
+            save_run_config(out, cfg, seeds, seed, chunk, checkpoint_every,
+                            None if reference is None else str(reference_path or "<in memory>"), sweep, digest)
+        return _loop(cfg, out, seeds, seed, chunk, checkpoint_every, reference, progress, tensorboard,
+                     resume_step=None, stop_after_chunks=stop_after_chunks, time_limit=time_limit, sweep=sweep)
+
+
+def _check_new_folder(out: pathlib.Path, *allowed: str) -> None:
+    """FileExistsError unless `out` is absent or holds nothing but `allowed`: a new run never
+    writes into a folder that holds anything (a run, or the user's own files)."""
+    if not out.exists():
+        return
+    if not out.is_dir():
+        raise FileExistsError(f"{out} exists and is not a folder: train into a new folder")
+    with contextlib.suppress(FileNotFoundError, RunFolderError):
+        load_run_config(out)
+        raise FileExistsError(f"{out} already holds a run: continue it with resume / --resume {out}, "
+                              "or train into a new folder")
+    others = sorted(p.name for p in out.iterdir() if p.name not in allowed)
+    if others:
+        raise FileExistsError(f"{out} is not empty and not a run folder (it holds {', '.join(others[:3])}"
+                              f"{', ...' if len(others) > 3 else ''}): train into a new or empty folder; "
+                              "nothing there was changed")
 
 
 def resume(out_dir: str | pathlib.Path, reference: Any = None, progress: bool = True, tensorboard: bool = True,
            stop_after_chunks: int | None = None, time_limit: float | None = None) -> dict:
-    """Continue the run in `out_dir` from its newest checkpoint (metrics past it are dropped)."""
+    """Continue the run in `out_dir` from its newest checkpoint that passes its checksums (the
+    newer ones are set aside, each named in one printed line; without any checkpoint, from the
+    start); metrics past it are dropped and `policy/` catches up with it.
+
+    The run's config.json is checked whole (`load_run_config`) and must match the checkpoint's;
+    the reference set is the copy in the run folder (or `reference`, for a run given one in
+    memory), and must have the hash recorded when the run started. RunFolderError otherwise;
+    RunInUseError while another process holds the folder."""
     out = pathlib.Path(out_dir)
     record = load_run_config(out)
     cfg = Config.from_dict(record["config"])
-    if reference is None and record.get("reference"):
+    with _lead_lock(out):
+        reference = _run_reference(out, record, reference)
+        step = _resume_step(out, cfg)
+        return _loop(cfg, out, record["seeds"], record["seed"], record["chunk"], record["checkpoint_every"],
+                     reference, progress, tensorboard, resume_step=step, stop_after_chunks=stop_after_chunks,
+                     time_limit=time_limit, sweep=record["sweep"])
+
+
+def _resume_step(out: pathlib.Path, cfg: Config) -> int:
+    """The step a resume starts from: the newest checkpoint that passes its checksums (the newer
+    ones set aside, one printed line each), 0 when the run never checkpointed. RunFolderError
+    when config.json no longer matches that checkpoint's config."""
+    folder = out / CHECKPOINT_DIR
+    if not checkpoint.committed_steps(folder):
+        print(f"{out}: no checkpoint yet; starting from outer step 0", flush=True)
+        return 0
+    step, skipped = checkpoint.newest_good(folder)
+    for bad, why in skipped:
+        where = checkpoint.set_aside(folder, bad) if jax.process_index() == 0 else folder / str(bad)
+        print(f"skipped checkpoint step {bad} ({why}); set aside as {where.name}; resuming from step {step}",
+              flush=True)
+    saved, meta = json.loads(cfg.to_json()), checkpoint.restore_metadata(folder, step)
+    if meta.get("config") != saved:
+        raise RunFolderError(f"{out}: {CONFIG_FILE} differs from the config of checkpoint step {step} in "
+                             f"{_differences(meta.get('config'), saved)}: was it edited?")
+    return step
+
+
+def _run_reference(out: pathlib.Path, record: dict, reference: Any) -> Any:
+    """The reference set a resumed run trains on, checked against the hash in config.json."""
+    expected = record["reference_sha256"]
+    if expected is None:
+        if reference is not None:
+            raise RunFolderError(f"{out}: the run trains on the generated reference set; resume it without one")
+        return None
+    if reference is None:
+        copy = out / REFERENCE_FILE
+        if not copy.exists():
+            raise RunFolderError(f"{out}: the run was given its reference set in memory "
+                                 f"({record['reference']}) and holds no {REFERENCE_FILE}: pass the same set to resume")
         from gacl_jax.tasks.reference import load_reference
 
-        reference = load_reference(record["reference"])
-    return _loop(cfg, out, record["seeds"], record["seed"], record["chunk"], record["checkpoint_every"], reference,
-                 progress, tensorboard, start_state="resume", stop_after_chunks=stop_after_chunks,
-                 time_limit=time_limit, sweep=record.get("sweep"))
+        reference = load_reference(copy)
+    if tasks_sha256(reference) != expected:
+        raise RunFolderError(f"{out}: the reference set differs from the one the run started with "
+                             f"(sha256 {expected[:12]}..., recorded in {CONFIG_FILE}): resuming would change training")
+    return reference
 
 
 def check_sweep(cfg: Config, sweep: dict | None) -> dict | None:
@@ -124,7 +348,7 @@ def sweep_layout(seeds: int, seed: int, sweep: dict | None) -> tuple[jax.Array, 
     return keys, {sweep["field"]: jax.numpy.asarray(per_run, jax.numpy.float32)}, per_run
 
 
-def _loop(cfg, out, seeds, seed, chunk, checkpoint_every, reference, progress, tensorboard, start_state,
+def _loop(cfg, out, seeds, seed, chunk, checkpoint_every, reference, progress, tensorboard, resume_step,
           stop_after_chunks, time_limit, sweep=None):
     started = time.perf_counter()
     train = make_train(cfg, reference=reference, verbose=progress)
@@ -132,10 +356,8 @@ def _loop(cfg, out, seeds, seed, chunk, checkpoint_every, reference, progress, t
     runs = int(keys.shape[0])
     state = jax.jit(over_seeds(lambda kh: train.init(*kh), runs))((keys, hparams))
     done = 0
-    if start_state == "resume":
-        state, meta = checkpoint.restore(out / CHECKPOINT_DIR, state)
-        done = int(meta["step"])
-        _truncate_metrics(out / METRICS_FILE, done)
+    if resume_step is not None:
+        state, done = _resume_state(out, state, resume_step)
 
     run_chunk = {}
 
@@ -175,7 +397,7 @@ def _loop(cfg, out, seeds, seed, chunk, checkpoint_every, reference, progress, t
         if chunks_done % checkpoint_every == 0 or done == total or out_of_time:
             meta = {"step": done, "config": cfg.to_dict(), "version": gacl_jax.__version__}
             checkpoint.save(out / CHECKPOINT_DIR, done, state, meta)
-            checkpoint.save(out / POLICY_DIR, done, state.student, meta)
+            checkpoint.save(out / POLICY_DIR, done, state.student, meta)  # a kill before it: resume catches up
         if out_of_time:
             print(f"time limit of {time_limit:.0f} s reached after {done} outer steps; checkpointed, "
                   f"continue with --resume {out}", flush=True)
@@ -187,8 +409,44 @@ def _loop(cfg, out, seeds, seed, chunk, checkpoint_every, reference, progress, t
     if writer is not None:
         writer.close()
     if sweep is not None and lead:
-        (out / SWEEP_FILE).write_text(json.dumps(sweep_summary(out / METRICS_FILE), indent=2))
+        checkpoint.write_atomic(out / SWEEP_FILE, json.dumps(sweep_summary(out / METRICS_FILE), indent=2).encode())
     return {"state": state, "metrics_file": out / METRICS_FILE, "steps": done, "sweep": sweep}
+
+
+def _resume_state(out: pathlib.Path, state: Any, step: int) -> tuple[Any, int]:
+    """(state, outer steps done) at checkpoint `step` (`state` itself for 0); metrics.csv is cut
+    back to that step and policy/ brought to it."""
+    meta = None
+    if step:
+        state, meta = checkpoint.restore(out / CHECKPOINT_DIR, state, step)
+    if jax.process_index() == 0:
+        _truncate_metrics(out / METRICS_FILE, step)
+        _catch_up_policy(out / POLICY_DIR, step, state.student, meta)
+    return state, step
+
+
+def _differences(a: Any, b: Any, prefix: str = "") -> str:
+    if isinstance(a, dict) and isinstance(b, dict):
+        return ", ".join(_differences(a.get(k), b.get(k), f"{prefix}{k}.") for k in sorted(set(a) | set(b))
+                         if a.get(k) != b.get(k))
+    return prefix.rstrip(".") or "the config"
+
+
+def _catch_up_policy(folder: pathlib.Path, done: int, student: Any, meta: dict | None) -> None:
+    """policy/ ends at step `done` like the checkpoints a resume starts from: newer policy steps
+    (of chunks being redone) are dropped, and a missing or damaged step `done` is saved again
+    from `student` (a run killed between saving checkpoints/ and policy/)."""
+    checkpoint.discard_after(folder, done)
+    if meta is None:
+        return
+    if done in checkpoint.steps(folder):
+        try:
+            checkpoint.verify(folder, done)
+            return
+        except checkpoint.CheckpointError:
+            pass
+    checkpoint.discard_after(folder, done - 1)
+    checkpoint.save(folder, done, student, meta)
 
 
 def over_seeds(fn, seeds: int):
@@ -293,7 +551,9 @@ def _save_snapshot(folder: pathlib.Path, snapshot: Any, step: int) -> None:
     """The tasks of the first seed's first slots at `step`, as snapshots/step_XXXXXXXX.npz."""
     folder.mkdir(exist_ok=True)
     arrays = {k: np.asarray(v)[0] for k, v in vars(jax.device_get(snapshot)).items()}
-    np.savez_compressed(folder / f"step_{step:08d}.npz", **arrays)
+    data = io.BytesIO()
+    np.savez_compressed(data, **arrays)
+    checkpoint.write_atomic(folder / f"step_{step:08d}.npz", data.getvalue())
 
 
 def load_snapshots(out_dir: str | pathlib.Path) -> dict[int, dict[str, np.ndarray]]:
@@ -311,13 +571,26 @@ def _fmt(x) -> str:
 
 
 def _truncate_metrics(path: pathlib.Path, step: int) -> None:
+    """Keep metrics.csv's header and its rows up to outer step `step`, byte for byte; a torn last
+    line (a kill mid-append) goes too. Rewritten atomically: a kill leaves the old file or the
+    new one. A file without a header (killed as it was created) is removed."""
     if not path.exists():
         return
-    with path.open() as f:
-        rows = list(csv.reader(f))
-    kept = [rows[0]] + [r for r in rows[1:] if int(r[0]) <= step]
-    with path.open("w", newline="") as f:
-        csv.writer(f).writerows(kept)
+    lines = path.read_bytes().splitlines(keepends=True)
+    if lines and not lines[-1].endswith(b"\n"):
+        lines.pop()
+    if not lines:
+        path.unlink()
+        return
+    kept = [lines[0]]
+    for i, line in enumerate(lines[1:], start=2):
+        try:
+            row_step = int(line.split(b",", 1)[0])
+        except ValueError:
+            raise RunFolderError(f"{path}: line {i} is not a metrics row: {line[:80]!r}") from None
+        if row_step <= step:
+            kept.append(line)
+    checkpoint.write_atomic(path, b"".join(kept))
 
 
 def read_metrics(path: str | pathlib.Path) -> dict[str, np.ndarray]:
@@ -348,13 +621,19 @@ def _write_tensorboard(writer, metrics: dict, start: int) -> None:
 
 def load_agents(out_dir: str | pathlib.Path) -> tuple[Config, Any]:
     """(config, student agent states with a leading seed axis) from the newest policy
-    checkpoint of the run in `out_dir` (a sweep's: one per run, value-major, see `sweep_layout`)."""
+    checkpoint of the run in `out_dir` (a sweep's: one per run, value-major, see `sweep_layout`);
+    RunFolderError when policy/ is behind checkpoints/ (a run stopped between the two saves)."""
     from gacl_jax import domains
     from gacl_jax.agents import networks, ppo
 
     out = pathlib.Path(out_dir)
     record = load_run_config(out)
     cfg = Config.from_dict(record["config"])
+    trained, kept = checkpoint.steps(out / CHECKPOINT_DIR), checkpoint.steps(out / POLICY_DIR)
+    if trained and (not kept or kept[-1] < trained[-1]):
+        raise RunFolderError(f"{out}: {POLICY_DIR}/ holds step {kept[-1] if kept else 'none'} but "
+                             f"{CHECKPOINT_DIR}/ step {trained[-1]} (the run stopped between the two saves): "
+                             f"resume it (run.py --resume {out}) to bring {POLICY_DIR}/ up to date")
     env = domains.make_env(cfg)
     network = networks.make_network(cfg.student, env.action_size)
     sweep = record.get("sweep")
