@@ -78,12 +78,15 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
 
     import gacl_jax as gj
+    from gacl_jax import checkpoint, experiment
     from gacl_jax import evaluate as ev
-    from gacl_jax import experiment
     from gacl_jax.controllers import CONTROLLERS
 
     folders = run_folders(args.runs)
-    loaded = {str(f): experiment.load_agents(f) for f in folders}
+    try:
+        loaded = {str(f): experiment.load_agents(f) for f in folders}
+    except (experiment.RunFolderError, checkpoint.CheckpointError) as e:
+        raise SystemExit(f"error: {e}") from None
     envs = {cfg.env for cfg, _ in loaded.values()} | ({args.env} if args.env else set())
     if len(envs) != 1:
         raise SystemExit(f"evaluate one env at a time, got {sorted(envs) or 'none (pass --env or runs)'}")

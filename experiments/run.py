@@ -24,11 +24,13 @@ def parse_args(argv=None):
     from gacl_jax.config import ENVS, METHODS, PRESETS
 
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--env", choices=ENVS, default="nav")
+    # the flags of a new run default to None (their defaults are NEW_RUN_DEFAULTS), so that
+    # --resume can tell that one was given
+    p.add_argument("--env", choices=ENVS, default=None, help="default: nav")
     p.add_argument("--method", choices=METHODS, default=None, help="default: the preset's (gacl)")
-    p.add_argument("--preset", choices=PRESETS, default="quick")
-    p.add_argument("--seeds", type=int, default=1, help="seeds trained together through vmap")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--preset", choices=PRESETS, default=None, help="default: quick")
+    p.add_argument("--seeds", type=int, default=None, help="seeds trained together through vmap (default 1)")
+    p.add_argument("--seed", type=int, default=None, help="default 0")
     p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
                    help="override a config field, dotted (repeatable): --set vae.latent_dim=16")
     p.add_argument("--sweep", default=None, metavar="FIELD=V1,V2,...",
@@ -44,13 +46,28 @@ def parse_args(argv=None):
     p.add_argument("--reference", default=None, help=".npz of the user's reference tasks (BARN format)")
     p.add_argument("--out", default=None, help="run folder (default runs/<env>-<method>-<time>)")
     p.add_argument("--chunk", type=int, default=None, help="outer steps per compiled call (default: ~20 per run)")
-    p.add_argument("--checkpoint-every", type=int, default=5, help="chunks between checkpoints")
-    p.add_argument("--resume", default=None, metavar="DIR", help="continue the run in DIR")
+    p.add_argument("--checkpoint-every", type=int, default=None, help="chunks between checkpoints (default 5)")
+    p.add_argument("--resume", default=None, metavar="DIR",
+                   help="continue the run in DIR as its config.json describes (the flags of a new run are refused)")
     p.add_argument("--time-limit", type=float, default=None, metavar="MINUTES",
                    help="checkpoint and stop after the chunk that ends past this wall time (--resume continues)")
     p.add_argument("--no-eval", action="store_true", help="skip the held-out evaluation at the end")
     p.add_argument("--eval-tasks", type=int, default=100, help="held-out tasks of the final evaluation")
-    return p.parse_args(argv)
+    args = p.parse_args(argv)
+    if args.resume is not None:
+        given = [f"--{name.replace('_', '-')}" for name in NEW_RUN_FLAGS if getattr(args, name) not in (None, [])]
+        if given:
+            raise SystemExit(f"--resume continues the run as its config.json describes; {', '.join(given)} "
+                             f"appl{'ies' if len(given) == 1 else 'y'} to a new run (train one instead)")
+    for name, default in NEW_RUN_DEFAULTS.items():
+        if getattr(args, name) is None:
+            setattr(args, name, default)
+    return args
+
+
+NEW_RUN_DEFAULTS = {"env": "nav", "preset": "quick", "seeds": 1, "seed": 0, "checkpoint_every": 5}
+NEW_RUN_FLAGS = ("env", "method", "preset", "seeds", "seed", "set", "sweep", "devices", "reference", "out", "chunk",
+                 "checkpoint_every")
 
 
 def main(argv=None) -> int:
@@ -58,30 +75,37 @@ def main(argv=None) -> int:
     if args.distributed:  # before anything asks jax for its devices
         initialize_distributed()
     import gacl_jax as gj
-    from gacl_jax import experiment
+    from gacl_jax import checkpoint, experiment
+
+    try:
+        return train_and_evaluate(args)
+    except gj.ConfigError as e:
+        raise SystemExit(f"config error: {e}") from None
+    except (gj.TaskError, experiment.RunFolderError, experiment.RunInUseError,
+            experiment.NonFiniteError, checkpoint.CheckpointError, FileExistsError, FileNotFoundError) as e:
+        raise SystemExit(f"error: {e}") from None
+
+
+def train_and_evaluate(args) -> int:
+    """main's work; the library's errors propagate (main turns each into one line)."""
+    import gacl_jax as gj
+    from gacl_jax import checkpoint, experiment
     from gacl_jax.config import parse_overrides
     from gacl_jax.train import make_mesh
 
     if args.resume:
-        if args.devices is not None:
-            raise SystemExit("--devices applies to a new run; a resumed run keeps the num_devices of its config.json")
-        result = experiment.resume(args.resume, time_limit=_seconds(args.time_limit))
         out = pathlib.Path(args.resume)
-        cfg = gj.Config.from_dict(experiment.load_run_config(out)["config"])
+        record = experiment.load_run_config(out)
+        result = experiment.resume(out, time_limit=_seconds(args.time_limit))
+        cfg, args.seed = gj.Config.from_dict(record["config"]), record["seed"]
     else:
-        try:
-            overrides = parse_overrides(args.set)
-        except gj.ConfigError as e:
-            raise SystemExit(str(e))
+        overrides = parse_overrides(args.set)
         if args.method:
             overrides["method"] = args.method
         if args.devices is not None or args.distributed:
             overrides["num_devices"] = args.devices if args.devices is not None else jax.device_count()
-        try:
-            cfg = gj.Config.preset(args.env, args.preset, **overrides)
-            make_mesh(cfg.num_devices)  # too few devices: an error before a run folder is made
-        except gj.ConfigError as e:
-            raise SystemExit(f"config error: {e}")
+        cfg = gj.Config.preset(args.env, args.preset, **overrides)
+        make_mesh(cfg.num_devices)  # too few devices: an error before a run folder is made
         reference = None
         if args.reference:
             from gacl_jax.tasks.reference import load_reference
@@ -92,13 +116,10 @@ def main(argv=None) -> int:
         print(f"gacl-jax {gj.__version__} on {jax.default_backend()}: env={cfg.env} method={cfg.method} "
               f"preset={args.preset} envs={cfg.num_envs} T={cfg.rollout_steps} outer steps={cfg.num_outer_steps} "
               f"seeds={args.seeds} devices={cfg.num_devices or 'plain'} -> {out}", flush=True)
-        try:
-            sweep = parse_sweep(args.sweep)
-            result = experiment.run(cfg, out, seeds=args.seeds, seed=args.seed, chunk=chunk,
-                                    checkpoint_every=args.checkpoint_every, reference=reference,
-                                    reference_path=args.reference, time_limit=_seconds(args.time_limit), sweep=sweep)
-        except gj.ConfigError as e:
-            raise SystemExit(f"config error: {e}")
+        sweep = parse_sweep(args.sweep)
+        result = experiment.run(cfg, out, seeds=args.seeds, seed=args.seed, chunk=chunk,
+                                checkpoint_every=args.checkpoint_every, reference=reference,
+                                reference_path=args.reference, time_limit=_seconds(args.time_limit), sweep=sweep)
     if result["steps"] < cfg.num_outer_steps:  # stopped by --time-limit: evaluate the finished run, not this one
         print(f"stopped at outer step {result['steps']} of {cfg.num_outer_steps}: no held-out evaluation until "
               f"--resume {out} finishes the run")
@@ -113,7 +134,7 @@ def main(argv=None) -> int:
             record["per_value"] = per_value_reports(report, sweep)
             for value, r in record["per_value"].items():
                 print(f"held-out evaluation ({report['num_tasks']} tasks), {sweep['field']}={value}: " + _means(r))
-        (out / "evaluation.json").write_text(json.dumps(record, indent=2))
+        checkpoint.write_atomic(out / "evaluation.json", json.dumps(record, indent=2).encode())
     print(f"results in {out}")
     return 0
 
