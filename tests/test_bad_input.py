@@ -21,12 +21,14 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import gacl_jax as gj
+import scripts
 from gacl_jax import checkpoint, experiment
 from gacl_jax.agents.ppo import PPOConfig
 from gacl_jax.curriculum.teacher import CurriculumConfig
 from gacl_jax.tasks import barn, reference, terrain, vae
 
 ConfigError, TaskError, CheckpointError = gj.ConfigError, gj.TaskError, checkpoint.CheckpointError
+RunFolderError = experiment.RunFolderError
 DOC = pathlib.Path(__file__).resolve().parents[1] / "docs" / "bad_input.md"
 S = barn.GRID_SIZE
 TC = terrain.TerrainConfig()
@@ -120,6 +122,16 @@ def damaged(tmp, how):
         (folder / "1" / "meta" / "metadata").write_text("{not json")
     elif how == "no state":
         shutil.rmtree(folder / "1" / "state")
+    elif how in ("same-size garbage", "one flipped bit"):
+        f = max((f for f in files if f.parent.name == "d"), key=lambda f: f.stat().st_size)
+        data = bytearray(f.read_bytes())
+        if how == "one flipped bit":
+            data[len(data) // 2] ^= 1
+        else:
+            data[8:24] = b"\x00garbage\x00garbage"
+        f.write_bytes(bytes(data))
+    elif how == "no checksums":
+        (folder / "1" / checkpoint.CHECKSUM_FILE).unlink()
     return folder
 
 
@@ -131,6 +143,62 @@ def empty_folder(tmp):
 def run_folder_without_config(tmp):
     (tmp / "run" / experiment.CHECKPOINT_DIR).mkdir(parents=True)
     return tmp / "run"
+
+
+def run_folder(tmp, edit=None, text=None, reference=None):
+    """A run folder's config.json as a tiny nav run writes it (with `reference`: a reference file
+    `reference`'s maps, its copy and hash), then `edit(record)` applied or `text` written instead."""
+    out = tmp / "run"
+    out.mkdir()
+    digest = None
+    if reference is not None:
+        digest = experiment.tasks_sha256(reference.load_reference(npz(tmp, **reference_arrays(nav_reference()))))
+        shutil.copy(tmp / "reference.npz", out / experiment.REFERENCE_FILE)
+    experiment.save_run_config(out, NAV, 1, 0, 1, 1, None if reference is None else "reference.npz",
+                               reference_sha256=digest)
+    path = out / experiment.CONFIG_FILE
+    if edit is not None:
+        record = json.loads(path.read_text())
+        edit(record)
+        path.write_text(json.dumps(record))
+    if text is not None:
+        path.write_text(text(path.read_text()))
+    return out
+
+
+def reference_arrays(tasks):
+    return {"grids": np.asarray(tasks.grid), "paths": np.asarray(tasks.path), "path_lengths": tasks.path_length}
+
+
+def replaced_reference(tmp):
+    """A run folder whose copy of the reference set was replaced by other maps."""
+    out = run_folder(tmp, reference=reference)
+    other = nav_reference(2)
+    np.savez(out / experiment.REFERENCE_FILE, **reference_arrays(other))
+    return out
+
+
+def without(*names):
+    def edit(record):
+        for name in names:
+            section = record
+            *parents, last = name.split(".")
+            for part in parents:
+                section = section[part]
+            del section[last]
+    return edit
+
+
+def user_folder(tmp):
+    """A folder of the user's own files (not a run)."""
+    (tmp / "mine").mkdir()
+    (tmp / "mine" / "config.json").write_text('{"my": "settings"}')
+    (tmp / "mine" / "metrics.csv").write_text("a,b\n1,2\n")
+    return tmp / "mine"
+
+
+def run_cli(*argv):
+    return scripts.load("run").main(list(argv))
 
 
 @functools.cache
@@ -289,14 +357,25 @@ TABLE = [
     ("checkpoints", "a step the folder does not have", lambda t: checkpoint.restore(saved(t), ck_state(), step=5),
      CheckpointError, "has no step 5; it has [1]"),
     ("checkpoints", "truncated data files", lambda t: checkpoint.restore(damaged(t, "truncate"), ck_state()),
-     CheckpointError, "cannot be restored"),
+     CheckpointError, "does not match its checksum"),
     ("checkpoints", "data files overwritten with garbage", lambda t: checkpoint.restore(damaged(t, "garbage"),
                                                                                          ck_state()),
-     CheckpointError, "cannot be restored"),
+     CheckpointError, "does not match its checksum"),
+    ("checkpoints", "garbage of the same size inside a data file",
+     lambda t: checkpoint.restore(damaged(t, "same-size garbage"), ck_state()), CheckpointError,
+     "step 1 is damaged: state/ocdbt.process_0/d/"),
+    ("checkpoints", "one flipped bit in a data file",
+     lambda t: checkpoint.restore(damaged(t, "one flipped bit"), ck_state()), CheckpointError,
+     "does not match its checksum"),
     ("checkpoints", "corrupted JSON metadata", lambda t: checkpoint.restore(damaged(t, "metadata"), ck_state()),
-     CheckpointError, "cannot be restored: JSONDecodeError"),
+     CheckpointError, "step 1 is damaged: meta/metadata does not match its checksum"),
     ("checkpoints", "the arrays' folder deleted", lambda t: checkpoint.restore(damaged(t, "no state"), ck_state()),
-     CheckpointError, "cannot be restored: KeyError"),
+     CheckpointError, "step 1 is damaged: state/_METADATA is missing"),
+    ("checkpoints", "a save killed before its checksums", lambda t: checkpoint.verify(damaged(t, "no checksums"), 1),
+     CheckpointError, "has no checksums.sha256: its save did not finish"),
+    ("checkpoints", "no checkpoint that passes its checksums",
+     lambda t: checkpoint.newest_good(damaged(t, "one flipped bit")), CheckpointError,
+     "passes its checksums: checkpoint"),
     ("checkpoints", "a checkpoint of another config: other shapes",
      lambda t: checkpoint.restore(saved(t), ck_state(n=5)), CheckpointError,
      "['w'] is float32[3, 4], expected float32[5, 4] (a checkpoint of another config?)"),
@@ -313,6 +392,57 @@ TABLE = [
      FileNotFoundError, "not a gacl-jax run folder"),
     ("checkpoints", "a policy from a folder that is not a run", lambda t: gj.load_policy(t / "nothing"),
      FileNotFoundError, "not a gacl-jax run folder"),
+    # run folders: each refused before anything is trained or written
+    ("run folders", "training into a folder of the user's own files",
+     lambda t: experiment.run(NAV, user_folder(t)), FileExistsError,
+     "is not empty and not a run folder (it holds config.json, metrics.csv): train into a new or empty folder"),
+    ("run folders", "training into a folder that holds a run", lambda t: experiment.run(NAV, run_folder(t)),
+     FileExistsError, "already holds a run: continue it with resume"),
+    ("run folders", "config.json without num_outer_steps",
+     lambda t: experiment.resume(run_folder(t, without("config.num_outer_steps"))), RunFolderError,
+     "config.json: config.num_outer_steps missing (a saved config is complete; nothing takes a default)"),
+    ("run folders", "config.json without a field of a section",
+     lambda t: experiment.resume(run_folder(t, without("config.vae.steps"))), RunFolderError,
+     "config.json: config.vae.steps missing"),
+    ("run folders", "config.json with an empty config",
+     lambda t: experiment.resume(run_folder(t, lambda r: r.update(config={}))), RunFolderError,
+     "config.json: config.env, config.method, config.num_envs"),
+    ("run folders", "config.json without seeds", lambda t: experiment.resume(run_folder(t, without("seeds"))),
+     RunFolderError, "config.json: field 'seeds' is missing"),
+    ("run folders", "config.json with seeds = 0",
+     lambda t: experiment.resume(run_folder(t, lambda r: r.update(seeds=0))), RunFolderError,
+     "config.json: seeds: must be >= 1, got 0"),
+    ("run folders", "config.json with a value the config refuses",
+     lambda t: experiment.resume(run_folder(t, lambda r: r["config"].update(num_envs=0))), RunFolderError,
+     "config.json: num_envs: must be > 0"),
+    ("run folders", "truncated config.json", lambda t: experiment.resume(run_folder(t, text=lambda x: x[:50])),
+     RunFolderError, "config.json: not valid JSON"),
+    ("run folders", "a policy of a folder with a truncated config.json",
+     lambda t: gj.load_policy(run_folder(t, text=lambda x: x[:50])), RunFolderError, "config.json: not valid JSON"),
+    ("run folders", "the run folder's copy of the reference set replaced",
+     lambda t: experiment.resume(replaced_reference(t)), RunFolderError,
+     "the reference set differs from the one the run started with"),
+    ("run folders", "a run given its reference set in memory, resumed without it",
+     lambda t: experiment.resume(run_folder(t, lambda r: r.update(reference="<in memory>", reference_sha256="0" * 64))),
+     RunFolderError, "was given its reference set in memory (<in memory>) and holds no reference.npz"),
+    ("run folders", "a reference set given to the resume of a run without one",
+     lambda t: experiment.resume(run_folder(t), reference=nav_reference()), RunFolderError,
+     "the run trains on the generated reference set; resume it without one"),
+    # command line: run.py refuses before a run folder is touched
+    ("command line", "--resume with --set", lambda t: run_cli("--resume", str(t), "--set", "num_outer_steps=9"),
+     SystemExit, "--resume continues the run as its config.json describes; --set applies to a new run"),
+    ("command line", "--resume with --seeds and --env",
+     lambda t: run_cli("--resume", str(t), "--seeds", "1", "--env", "nav"), SystemExit,
+     "--env, --seeds apply to a new run"),
+    ("command line", "--resume with --method, --reference or --out",
+     lambda t: run_cli("--resume", str(t), "--method", "base", "--reference", "x.npz", "--out", str(t)), SystemExit,
+     "--method, --reference, --out apply to a new run"),
+    ("command line", "--out on a folder of the user's own files",
+     lambda t: run_cli("--preset", "tiny", "--out", str(user_folder(t))), SystemExit,
+     "/mine is not empty and not a run folder"),
+    ("command line", "--resume of a folder with a truncated config.json",
+     lambda t: run_cli("--resume", str(run_folder(t, text=lambda x: x[:50]))), SystemExit,
+     "/run/config.json: not valid JSON"),
 ]
 
 
@@ -325,6 +455,7 @@ def test_bad_input_is_a_clear_error(tmp_path, group, description, call, error, m
         call(tmp_path)
     assert type(info.value) is error, f"{description}: got {type(info.value).__name__}: {info.value}"
     assert message in str(info.value), f"{description}: {message!r} not in {str(info.value)!r}"
+    assert "\n" not in str(info.value), f"{description}: not one line"
 
 
 def test_config_errors_come_before_any_tracing(tmp_path):
@@ -373,8 +504,9 @@ def render_doc() -> str:
              "before anything is traced. `ConfigError` and `TaskError` are `gacl_jax.ConfigError` /",
              "`gacl_jax.TaskError` (both `ValueError`s), `CheckpointError` is `gacl_jax.checkpoint.CheckpointError`.",
              "Reference sets given in memory are checked by `gacl_jax.tasks.reference.check_reference(cfg, tasks)`.",
-             "Faults during a run (NaN/inf, a killed process, a failed save) are covered in tests/test_faults.py:",
-             "`experiment.NonFiniteError` names the agent and the outer step; the last good checkpoint stays.", ""]
+             "Run folders: `RunFolderError` is `gacl_jax.experiment.RunFolderError` (a `ValueError`); run.py turns",
+             "each error into one line and a non-zero exit (`SystemExit`). Faults during a run (kills, damaged",
+             "checkpoints, failed saves, a folder in use, NaN/inf) are in docs/faults.md.", ""]
     for group in dict.fromkeys(row[0] for row in TABLE):
         lines += [f"## {group.capitalize()}", "", "| Input | Error | Message contains |", "|---|---|---|"]
         lines += [f"| {cell(d)} | `{e.__name__}` | `{cell(m)}` |" for g, d, _, e, m in TABLE if g == group]

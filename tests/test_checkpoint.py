@@ -95,7 +95,7 @@ def test_damage_that_orbax_reads_silently_fails_the_checksum(tmp_path, how):
         checkpoint.restore(tmp_path, _state(0, n=300))
 
 
-def test_restore_newest_good_falls_back_and_says_what_it_skipped(tmp_path):
+def test_newest_good_falls_back_and_says_what_it_skipped(tmp_path):
     """Step 3 damaged, step 2's save killed before its checksums: the newest good step is 1; the
     skipped ones are named newest first; setting them aside lets the steps be saved again."""
     for step in (1, 2, 3):
@@ -104,8 +104,8 @@ def test_restore_newest_good_falls_back_and_says_what_it_skipped(tmp_path):
     f = _data_file(tmp_path / "3")
     f.write_bytes(f.read_bytes()[:-1])
     assert checkpoint.steps(tmp_path) == [1, 3]
-    state, _, skipped = checkpoint.restore_newest_good(tmp_path, _state(0))
-    assert int(state["step"]) == 1
+    step, skipped = checkpoint.newest_good(tmp_path)
+    assert step == 1
     assert [s for s, _ in skipped] == [3, 2]
     assert "does not match its checksum" in skipped[0][1] and "its save did not finish" in skipped[1][1]
     for step, _ in skipped:
@@ -115,7 +115,7 @@ def test_restore_newest_good_falls_back_and_says_what_it_skipped(tmp_path):
     (tmp_path / "1" / "meta" / "metadata").write_text("{ }")
     (tmp_path / "2" / "meta" / "metadata").write_text("{ }")
     with pytest.raises(checkpoint.CheckpointError, match="no checkpoint in .* passes its checksums"):
-        checkpoint.restore_newest_good(tmp_path, _state(0))
+        checkpoint.newest_good(tmp_path)
 
 
 def test_a_save_killed_before_its_checksums_is_redone(tmp_path):
