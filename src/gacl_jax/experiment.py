@@ -55,6 +55,7 @@ METRICS_FILE = "metrics.csv"
 CHECKPOINT_DIR = "checkpoints"
 SNAPSHOT_DIR = "snapshots"
 POLICY_DIR = "policy"
+POLICY_FILE = "policy.npz"  # a kept policy (export_policy): the students' weights without optimiser state
 SWEEP_FILE = "sweep_summary.json"
 REFERENCE_FILE = "reference.npz"
 LOCK_FILE = "run.lock"
@@ -639,8 +640,58 @@ def load_agents(out_dir: str | pathlib.Path) -> tuple[Config, Any]:
     sweep = record.get("sweep")
     keys = jax.random.split(jax.random.PRNGKey(0), record["seeds"] * (len(sweep["values"]) if sweep else 1))
     template = jax.vmap(lambda k: ppo.init_agent(cfg.student, network, k, env.observation_size))(keys)
+    if not kept and (out / POLICY_FILE).is_file():
+        return cfg, _read_kept_policy(out / POLICY_FILE, template)
     agents, _ = checkpoint.restore(out / POLICY_DIR, template)
     return cfg, agents
+
+
+_KEPT = ("params", "obs_stats", "return_stats")  # what a kept policy holds of each student's AgentState
+
+
+def export_policy(out_dir: str | pathlib.Path, dest: str | pathlib.Path, seeds=(0, 1, 2)) -> pathlib.Path:
+    """Keep the final students of `seeds` of the run in `out_dir` as a small folder that
+    `load_policy` / `load_agents` and experiments/evaluate.py read like a run: `dest`/config.json
+    (the run's, with `seeds` = how many are kept and `kept_seeds` = which) and `dest`/policy.npz
+    (their parameters and observation statistics, float32, without the optimiser state that a
+    checkpoint also holds). Returns `dest`."""
+    out, dest = pathlib.Path(out_dir), pathlib.Path(dest)
+    record = load_run_config(out)
+    _, agents = load_agents(out)
+    count = jax.tree.leaves(agents)[0].shape[0]
+    seeds = [int(s) for s in seeds]
+    require(len(seeds) > 0 and all(0 <= s < count for s in seeds) and len(set(seeds)) == len(seeds), "seeds",
+            f"must be distinct seed indices in [0, {count}), got {seeds}")
+    require(record.get("sweep") is None, "seeds", "a sweep's runs are not kept by export_policy (one value per folder)")
+    chosen = jax.tree.map(lambda x: np.asarray(x)[seeds], {k: getattr(agents, k) for k in _KEPT})
+    arrays = {jax.tree_util.keystr(path): leaf for path, leaf in jax.tree_util.tree_flatten_with_path(chosen)[0]}
+    dest.mkdir(parents=True, exist_ok=True)
+    buffer = io.BytesIO()
+    np.savez_compressed(buffer, **arrays)
+    checkpoint.write_atomic(dest / POLICY_FILE, buffer.getvalue())
+    kept_record = {**record, "seeds": len(seeds), "kept_seeds": seeds, "kept_from": str(out)}
+    checkpoint.write_atomic(dest / CONFIG_FILE, json.dumps(kept_record, indent=2, sort_keys=True).encode())
+    return dest
+
+
+def _read_kept_policy(path: pathlib.Path, template):
+    """A kept policy.npz into `template` (agent states with a seed axis); RunFolderError naming
+    the file when its arrays do not fit the config's network."""
+    chosen = {k: getattr(template, k) for k in _KEPT}
+    try:
+        with np.load(path, allow_pickle=False) as f:
+            arrays = {name: f[name] for name in f.files}
+    except (OSError, ValueError) as e:
+        raise RunFolderError(f"{path}: cannot be read as a kept policy ({e})") from e
+    leaves, treedef = jax.tree_util.tree_flatten_with_path(chosen)
+    filled = []
+    for key_path, leaf in leaves:
+        name = jax.tree_util.keystr(key_path)
+        if name not in arrays or arrays[name].shape != leaf.shape:
+            found = arrays[name].shape if name in arrays else "nothing"
+            raise RunFolderError(f"{path}: {name} should be {tuple(leaf.shape)} for the config beside it, found {found}")
+        filled.append(jax.numpy.asarray(arrays[name], leaf.dtype))
+    return template.replace(**jax.tree_util.tree_unflatten(treedef, filled))
 
 
 def load_policy(out_dir: str | pathlib.Path, seed: int = 0, deterministic: bool = True):

@@ -197,6 +197,7 @@ class TeacherCurriculum:
         state = teacher_lib.observe(self.cfg, state, tp.proposal, regret, tp.recorded_latent,
                                     results.student_return_norm, tp.grounded, k_obs)
         state, metrics = teacher_lib.maybe_update(self.cfg, state, k_upd)
+        metrics.update(teacher_lib.policy_summary(self.cfg, state))
         ret_teacher = _masked_mean(results.student_return_norm, ~tp.grounded)
         ret_ground = _masked_mean(results.student_return_norm, tp.grounded)
         state = state.replace(epsilon=teacher_lib.adapt_epsilon(self.cfg, state.epsilon, ret_ground, ret_teacher))

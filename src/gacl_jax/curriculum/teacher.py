@@ -408,6 +408,17 @@ def maybe_update(cfg, ts: TeacherState, key: jax.Array) -> tuple[TeacherState, d
     return ts, {**metrics, "updated": full.astype(jnp.float32)}
 
 
+def policy_summary(cfg, ts: TeacherState) -> dict:
+    """What the teacher's policy is now, at its current states ts.last_obs (float32 [] each):
+    policy_entropy, the mean entropy of its Gaussians (nats; it falls as the teacher commits), and
+    policy_mean_norm, the norm of its mean latent averaged over the slots (0 at initialisation,
+    whose output layer is near zero: how far the teacher has moved from the prior's centre)."""
+    network = teacher_network(cfg, action_size(ts))
+    dist, _ = network.apply(ts.agent.params, ppo.normalize(cfg.teacher, ts.agent.obs_stats, ts.last_obs))
+    return {"policy_entropy": jnp.mean(dist.entropy()),
+            "policy_mean_norm": jnp.linalg.norm(jnp.mean(dist.mean(), axis=0))}
+
+
 def adapt_epsilon(cfg, epsilon: jax.Array, ref_return: jax.Array, teacher_return: jax.Array) -> jax.Array:
     """The next grounding probability (float32 []), when cfg.curriculum.adaptive_epsilon.
 

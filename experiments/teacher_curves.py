@@ -1,0 +1,107 @@
+"""What the teacher of a run learned: its policy, its critic and the tasks it wrote, over training.
+
+    python experiments/teacher_curves.py runs/nav-gacl-1 [--out teacher.png] [--json teacher.json]
+
+Reads the run folder's metrics.csv (one row per outer step and seed) and draws four panels
+against outer steps, one line per seed: the teacher policy's entropy and the norm of its mean
+latent (`teacher/policy_entropy`, `teacher/policy_mean_norm`), its critic's explained variance at
+each of its PPO updates, the difficulty of the tasks the teacher wrote beside that of the
+grounded reference tasks (`difficulty_teacher`, `difficulty_grounded`), and the student's
+normalised return. Prints each quantity's mean over the first and the last quarter of the run,
+and the correlation over outer steps between the teacher tasks' difficulty and the student's
+return (does the teacher write harder tasks as the student improves?).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import pathlib
+import sys
+
+import numpy as np
+
+QUANTITIES = ("teacher/policy_entropy", "teacher/policy_mean_norm", "teacher/explained_variance",
+              "difficulty_teacher", "difficulty_grounded", "student_return_norm", "regret")
+
+
+def per_seed(metrics: dict) -> dict:
+    """{column: float [seeds, steps]} from read_metrics' columns (rows ordered by step, then seed)."""
+    seeds = np.asarray(metrics["seed"]).astype(int)
+    count = int(seeds.max()) + 1
+    return {k: np.asarray(v, float).reshape(-1, count).T for k, v in metrics.items()}
+
+
+def summarise(m: dict) -> dict:
+    """First- and last-quarter means (explained variance over update steps only) and the
+    correlation of the teacher tasks' difficulty with the student's return, per seed averaged."""
+    steps = m["step"].shape[1]
+    quarter = max(1, steps // 4)
+    updated = m["teacher/updated"] > 0
+    out = {}
+    for name in QUANTITIES:
+        x = m[name]
+        for part, cols in (("first", slice(0, quarter)), ("last", slice(steps - quarter, steps))):
+            keep = updated[:, cols] if name == "teacher/explained_variance" else np.isfinite(x[:, cols])
+            out[f"{name}@{part}"] = float(np.mean(x[:, cols][keep])) if keep.any() else float("nan")
+    corr = [np.corrcoef(d, r)[0, 1] for d, r in zip(m["difficulty_teacher"], m["student_return_norm"])
+            if np.std(d) > 0 and np.std(r) > 0]
+    out["corr(difficulty_teacher, student_return_norm)"] = float(np.mean(corr)) if corr else float("nan")
+    out["teacher_updates"] = int(updated[0].sum())
+    return out
+
+
+def figure(m: dict, path: pathlib.Path, title: str) -> None:
+    from gacl_jax import viz
+
+    plt = viz.plt
+    steps = m["step"][0]
+    updated = m["teacher/updated"][0] > 0
+    fig, axes = plt.subplots(1, 4, figsize=(19, 4))
+    window = max(1, len(steps) // 20)
+    viz.curve_panel(axes[0], {"entropy (nats)": (steps, m["teacher/policy_entropy"])}, "policy entropy")
+    twin = axes[0].twinx()
+    twin.plot(steps, m["teacher/policy_mean_norm"].mean(0), color="tab:red", label="|mean latent|")
+    twin.set_ylabel("|mean latent|", color="tab:red")
+    viz.curve_panel(axes[1], {"critic": (steps[updated], m["teacher/explained_variance"][:, updated])},
+                    "explained variance (at updates)")
+    viz.curve_panel(axes[2], {"teacher tasks": (steps, m["difficulty_teacher"]),
+                              "reference tasks (grounded)": (steps, m["difficulty_grounded"])}, "difficulty", window)
+    viz.curve_panel(axes[3], {"student": (steps, m["student_return_norm"])}, "normalised return", window)
+    for ax in axes:
+        ax.set_xlabel("outer step")
+    axes[2].legend(fontsize=8)
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("run", help="a run folder of a method with a teacher (gacl and its ablations, clutr)")
+    p.add_argument("--out", default=None, help="figure path (default: RUN/teacher.png)")
+    p.add_argument("--json", default=None, help="also write the summary here")
+    args = p.parse_args(argv)
+    from gacl_jax.experiment import METRICS_FILE, read_metrics
+
+    run = pathlib.Path(args.run)
+    if not (run / METRICS_FILE).is_file():
+        raise SystemExit(f"error: {run / METRICS_FILE} not found: not a run folder, or a run with no step yet")
+    m = per_seed(read_metrics(run / METRICS_FILE))
+    missing = [q for q in QUANTITIES + ("teacher/updated",) if q not in m]
+    if missing:
+        raise SystemExit(f"error: {run} has no {', '.join(missing)} in its metrics: not a run of a method with a "
+                         "teacher (or one from before these metrics existed)")
+    summary = summarise(m)
+    for k, v in summary.items():
+        print(f"{k:>52}  {v:.4g}" if isinstance(v, float) else f"{k:>52}  {v}")
+    out = pathlib.Path(args.out) if args.out else run / "teacher.png"
+    figure(m, out, str(run))
+    print(f"wrote {out}")
+    if args.json:
+        pathlib.Path(args.json).write_text(json.dumps(summary, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
