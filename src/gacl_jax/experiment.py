@@ -371,7 +371,8 @@ def load_policy(out_dir: str | pathlib.Path, seed: int = 0, deterministic: bool 
 
     A recurrent student (student.recurrent != "none"): `policy(obs, hidden) -> (action, hidden)`
     (`policy(obs, hidden, key)` when sampling), starting from `policy.zero_hidden(batch_shape)`
-    (zeros [*batch_shape, recurrent_size]); zero the hidden state again at every episode start."""
+    (zeros [*batch_shape, recurrent_size]); zero the hidden state again at every episode start.
+    An observation whose last axis is not the env's observation size raises ValueError."""
     from gacl_jax import domains
     from gacl_jax.agents import networks, ppo
 
@@ -380,10 +381,17 @@ def load_policy(out_dir: str | pathlib.Path, seed: int = 0, deterministic: bool 
     if not 0 <= seed < seeds:
         raise ValueError(f"seed must be in [0, {seeds}), got {seed}")
     agent = jax.tree.map(lambda x: x[seed], agents)
-    network = networks.make_network(cfg.student, domains.make_env(cfg).action_size)
+    env = domains.make_env(cfg)
+    network = networks.make_network(cfg.student, env.action_size)
+
+    def check(obs):
+        if jax.numpy.shape(obs)[-1:] != (env.observation_size,):
+            raise ValueError(f"policy: obs must have shape [..., {env.observation_size}] (the {cfg.env} env's "
+                             f"observation), got {list(jax.numpy.shape(obs))}")
 
     if network.is_recurrent:
         def policy(obs, hidden, key=None):
+            check(obs)
             action, _, _, hidden = ppo.act(cfg.student, network, agent, obs,
                                            jax.random.PRNGKey(0) if deterministic else key,
                                            deterministic=deterministic, hidden=hidden)
@@ -392,10 +400,12 @@ def load_policy(out_dir: str | pathlib.Path, seed: int = 0, deterministic: bool 
         policy.zero_hidden = network.zero_hidden
     elif deterministic:
         def policy(obs):
+            check(obs)
             action, _, _ = ppo.act(cfg.student, network, agent, obs, jax.random.PRNGKey(0), deterministic=True)
             return jax.numpy.clip(action, -1.0, 1.0)
     else:
         def policy(obs, key):
+            check(obs)
             action, _, _ = ppo.act(cfg.student, network, agent, obs, key)
             return jax.numpy.clip(action, -1.0, 1.0)
     return policy

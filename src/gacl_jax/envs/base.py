@@ -13,6 +13,8 @@ import jax
 import numpy as np
 from flax import struct
 
+from gacl_jax import validation as v
+
 
 @struct.dataclass
 class State:
@@ -55,6 +57,38 @@ class Env(Protocol):
     def step(self, state: State, action: jax.Array) -> State: ...
 
     def sample_target_tasks(self, key: jax.Array, n: int) -> Any: ...
+
+
+def check_task_fields(task: Any, kind: type, shapes: dict[str, tuple]) -> bool:
+    """TaskError unless `task` has every field of `shapes` with exactly that shape (one task, no
+    batch axis), naming the field and, for a batch, saying to vmap. `kind` is the task class
+    named in the message. Returns False where a field is traced (under jit or vmap: the shapes
+    were checked by the tracing), True where the values are concrete and can be checked further."""
+    for name, shape in shapes.items():
+        if not hasattr(task, name):
+            raise v.TaskError(f"task: has no field {name!r}; expected a {kind.__module__}.{kind.__name__}, "
+                              f"got {type(task).__name__}")
+        value = getattr(task, name)
+        if isinstance(value, jax.core.Tracer):
+            return False
+        got = np.shape(value)
+        if got != shape:
+            hint = " (reset takes one task; vmap it over a batch)" if got[1:] == shape else ""
+            raise v.TaskError(f"task.{name}: expected shape {shape}, got {got}{hint}")
+    return True
+
+
+def check_step_input(state: State, action: Any, observation_size: int, action_size: int) -> None:
+    """ValueError unless `state` is one env's (obs [observation_size]) and `action` has shape
+    [action_size]: `step` takes one env; a batch goes through `jax.vmap(env.step)`."""
+    obs = np.shape(state.obs)
+    if obs != (observation_size,):
+        batch = f"a batch {list(obs[:-1])} of envs" if obs[-1:] == (observation_size,) else "not one env's"
+        raise ValueError(f"step: the state is {batch} (obs shape {obs}), but step takes one env's state: "
+                         f"vmap it over a batch, jax.vmap(env.step)(states, actions [n, {action_size}])")
+    if np.shape(action) != (action_size,):
+        raise ValueError(f"step: action must have shape ({action_size},) per env (vmap step over a batch), "
+                         f"got {np.shape(action)}")
 
 
 def render_poses(model, qpos: np.ndarray, height: int, width: int, camera=None) -> np.ndarray:

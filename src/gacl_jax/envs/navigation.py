@@ -80,7 +80,7 @@ from mujoco import mjx
 
 from gacl_jax import validation as v
 from gacl_jax.envs import lidar
-from gacl_jax.envs.base import State, render_poses
+from gacl_jax.envs.base import State, check_step_input, check_task_fields, render_poses
 from gacl_jax.tasks import barn
 
 ASSET = pathlib.Path(__file__).parent / "assets" / "nav_jackal.xml"
@@ -274,6 +274,7 @@ class NavEnv:
     def step(self, state: State, action: jax.Array) -> State:
         """One env step (`control_dt` seconds); auto-resets to `state.next_task` when done."""
         cfg = self.config
+        check_step_input(state, action, self.observation_size, self.action_size)
         action, nan_action = self._repair_action(action)
         v_cmd, omega = self._command(action)
         task = state.task
@@ -381,9 +382,6 @@ class NavEnv:
 
     def _repair_action(self, action: jax.Array) -> tuple[jax.Array, jax.Array]:
         """(action clipped to [-1, 1] with NaN entries made neutral, 1.0 if it held a NaN)."""
-        if jnp.shape(action) != (self.action_size,):
-            raise ValueError(f"action: expected shape ({self.action_size},) per env (vmap step over a batch), "
-                             f"got {jnp.shape(action)}")
         action = jnp.asarray(action, jnp.float32)
         nan = jnp.isnan(action)
         action = jnp.clip(jnp.where(nan, self._neutral_action(), action), -1.0, 1.0)
@@ -527,22 +525,16 @@ def _check_task(task) -> None:
     """TaskError for a malformed task given outside jit (traced values are not checked)."""
     fields = {"grid": (barn.GRID_SIZE, barn.GRID_SIZE), "start": (3,), "goal": (2,), "path": (barn.MAX_PATH, 2),
               "path_length": ()}
-    for name, shape in fields.items():
-        if not hasattr(task, name):
-            raise v.TaskError(f"task: has no field {name!r}; expected a gacl_jax.tasks.barn.NavTask")
-        value = getattr(task, name)
-        if isinstance(value, jax.core.Tracer):
-            return
-        value = np.asarray(value)
+    if not check_task_fields(task, barn.NavTask, fields):
+        return
+    for name in fields:
+        value = np.asarray(getattr(task, name))
         if name == "grid":
             barn.check_grids(value)
-        if value.shape != shape:
-            hint = " (reset takes one task; vmap it over a batch)" if value.shape[1:] == shape else ""
-            raise v.TaskError(f"task.{name}: expected shape {shape}, got {value.shape}{hint}")
-        if name in ("path", "path_length"):
+        elif name in ("path", "path_length"):
             if not np.issubdtype(value.dtype, np.integer):
                 raise v.TaskError(f"task.{name}: expected an integer dtype, got {value.dtype}")
-        elif name != "grid" and not np.all(np.isfinite(value)):
+        elif not np.all(np.isfinite(value)):
             raise v.TaskError(f"task.{name}: must be finite, got {value.tolist()}")
     length = int(np.asarray(task.path_length))
     if not 0 <= length <= barn.MAX_PATH:

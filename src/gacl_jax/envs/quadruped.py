@@ -52,7 +52,7 @@ from brax import math as bmath
 from mujoco import mjx
 
 from gacl_jax import validation as v
-from gacl_jax.envs.base import State, render_poses
+from gacl_jax.envs.base import State, check_step_input, check_task_fields, render_poses
 from gacl_jax.tasks import terrain
 from gacl_jax.tasks.terrain import TerrainConfig, TerrainTask
 
@@ -223,7 +223,10 @@ class QuadrupedEnv:
     # ---- reset / step ------------------------------------------------------------------------
 
     def reset(self, key: jax.Array, task: TerrainTask) -> State:
-        """A new episode on `task` at its start pose (joint angles jittered by init_noise)."""
+        """A new episode on `task` (one TerrainTask, no batch axis; vmap for a batch) at its start
+        pose (joint angles jittered by init_noise)."""
+        grid = tuple(self.terrain_config.grid_shape)
+        check_task_fields(task, TerrainTask, {"floor": grid, "ceiling": grid, "start": (3,), "goal": (2,)})
         key, k_noise = jax.random.split(key)
         data = self._initial_data(k_noise, task)
         zeros = jnp.zeros(self.action_size, jnp.float32)
@@ -238,9 +241,7 @@ class QuadrupedEnv:
     def step(self, state: State, action: jax.Array) -> State:
         """One 50 Hz control step: `n_substeps` physics steps, reward, metrics, auto-reset."""
         c = self.config
-        if jnp.shape(action) != (self.action_size,):
-            raise ValueError(f"quadruped.step: action must have shape ({self.action_size},) per env "
-                             f"(vmap for batches), got {jnp.shape(action)}")
+        check_step_input(state, action, self.observation_size, self.action_size)
         action = jnp.clip(jnp.nan_to_num(jnp.asarray(action, jnp.float32)), -1.0, 1.0)
         model = self.model_for_task(state.task)
         data, effort, collided = self._physics(model, state.data, action)
