@@ -118,6 +118,7 @@ def _child_toy(out: pathlib.Path) -> dict:
     state, metrics = jax.block_until_ready(jax.jit(train.run, static_argnums=1)(state, NUM_OUTER_STEPS))
     _save(out, "sharded", TrainOutput(state=state, metrics=metrics))
     _save(out, "vmapped", jax.block_until_ready(jax.jit(over_seeds(train, SEEDS))(keys)))
+    _save(out, "eager", jax.block_until_ready(train(keys[0])))  # no jax.jit around it
     obs = jax.jit(functools.partial(_rollout_obs, train, "one"))(keys[0])
     obs_seeds = jax.jit(jax.vmap(functools.partial(_rollout_obs, train, "seeds")))(keys)
     params = jax.tree.leaves(state.student.params)[0]
@@ -197,6 +198,13 @@ def test_two_devices_give_the_one_device_result(toy):
     out, info = toy
     assert info["device_count"] == 2
     _assert_close(_load(out, "plain_0"), _load(out, "sharded"), "2 devices vs plain")
+
+
+def test_an_eager_call_on_two_devices_gives_the_one_device_result(toy):
+    """`make_train(cfg with num_devices=2)(key)` called without jax.jit runs (train is jitted
+    for a mesh) and ends where the plain program does."""
+    out, _ = toy
+    _assert_close(_load(out, "plain_0"), _load(out, "eager"), "eager 2 devices vs plain")
 
 
 def test_vmapped_seeds_on_two_devices_give_each_seed_alone(toy):

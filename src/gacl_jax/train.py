@@ -226,7 +226,9 @@ def make_train(cfg: Config, reference: Any = None, vae_params: Any = None, verbo
                 `jax.vmap(train)(keys, hparams)` sweeps them in one program (default: cfg's).
     With `cfg.physics` on, the student env runs randomised physics (envs/randomisation.py).
     With `cfg.num_devices` = N, the envs are split over N devices (see the module docstring);
-    the train state comes out replicated on them (ConfigError if jax sees fewer than N).
+    the train state comes out replicated on them (ConfigError if jax sees fewer than N); train,
+    init and run are then jitted functions (called eagerly, the program would mix arrays
+    committed to the mesh with arrays on one device).
     Also exposed: `train.init(key, hparams=None) -> TrainState`, `train.run(state, num_steps)
     -> (state, metrics)` (num_steps static) for running the same scan in chunks, and
     `train.env`, `train.curriculum`, `train.reference`, `train.network`, `train.mesh` (None
@@ -329,6 +331,9 @@ def make_train(cfg: Config, reference: Any = None, vae_params: Any = None, verbo
         state, metrics = run(init(key, hparams), cfg.num_outer_steps)
         return TrainOutput(state=state, metrics=metrics)
 
+    if mesh is not None:
+        init, run = jax.jit(init), jax.jit(run, static_argnums=1)
+        train = jax.jit(train)
     train.init, train.run = init, run
     train.env, train.curriculum, train.network, train.domain = env, curriculum, network, domain
     train.reference, train.mesh = domain.reference, mesh
