@@ -42,6 +42,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from gacl_jax import cli
+
 sys.path.insert(0, __file__.rsplit("/", 1)[0])
 from env_throughput import env_rollout, lidar_rollout, per_task_models, physics_rollout, sample_tasks  # noqa: E402
 import trace_summary  # noqa: E402
@@ -92,12 +94,13 @@ def card_limits(repeats: int) -> dict:
     return out
 
 
+@cli.entry_point
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--env", choices=("nav", "quadruped"), default="nav")
-    p.add_argument("--envs", type=int, default=128)
-    p.add_argument("--rollout-steps", type=int, default=256)
-    p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--envs", type=cli.positive_int, default=128)
+    p.add_argument("--rollout-steps", type=cli.positive_int, default=256)
+    p.add_argument("--repeats", type=cli.positive_int, default=3)
     p.add_argument("--preset", default="paper", help="sizes of the networks and the VAE")
     p.add_argument("--trace", default=None, metavar="DIR", help="also count each part's executed device ops")
     p.add_argument("--json", default=None)

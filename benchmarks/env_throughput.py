@@ -30,13 +30,14 @@ import time
 import jax
 import jax.numpy as jnp
 import numpy as np
-from mujoco import mjx
 
 import gacl_jax as gj
+from gacl_jax import cli
 from gacl_jax.config import parse_overrides
 from gacl_jax.envs import lidar
 from gacl_jax.envs.navigation import NavEnv, NavEnvConfig
 from gacl_jax.envs.quadruped import QuadrupedEnvConfig
+from mujoco import mjx  # after gacl_jax, which imports MJX without its warp noise
 
 
 def timed(fn, *args, steps: int) -> dict:
@@ -205,11 +206,12 @@ def _row(r: dict) -> str:
             f"{num('lidar_scans_per_s', '.0f'):>12}")
 
 
+@cli.entry_point
 def main(argv=None) -> list[dict]:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--env", default="nav", choices=gj.envs.ENV_NAMES)
-    parser.add_argument("--batch", type=int, nargs="+", default=[1024])
-    parser.add_argument("--steps", type=int, default=50, help="env steps per timed call")
+    parser.add_argument("--batch", type=cli.positive_int, nargs="+", default=[1024])
+    parser.add_argument("--steps", type=cli.positive_int, default=50, help="env steps per timed call")
     parser.add_argument("--brax-ant", action="store_true", help="also time brax's MJX ant (flat floor)")
     parser.add_argument("--variant", action="append",
                         help="time the env with these overrides of its config (NavEnvConfig, "

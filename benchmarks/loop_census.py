@@ -28,6 +28,8 @@ import re
 import sys
 from dataclasses import dataclass, field
 
+from gacl_jax import cli
+
 # jax.random's jitted helpers: a loop under one of them is the CPU lowering's rolled threefry
 RANDOM_BITS = re.compile(r"jit\((_threefry\w*|_uniform|_normal\w*|_randint|_shuffle|_bernoulli|_gumbel|"
                          r"_random_bits|_categorical|_truncated_normal)\)")
@@ -167,13 +169,14 @@ def census(env: str, method: str, num_envs: int, rollout_steps: int, preset: str
             "backend": jax.default_backend(), "tree": format_tree(roots), **per_step(roots, rollout_steps)}
 
 
+@cli.entry_point
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--env", default="nav", choices=["nav", "quadruped"])
     p.add_argument("--method", default="base")
     p.add_argument("--preset", default="quick", choices=["tiny", "quick", "session", "paper"])
-    p.add_argument("--envs", type=int, default=8)
-    p.add_argument("--rollout-steps", type=int, default=7,
+    p.add_argument("--envs", type=cli.positive_int, default=8)
+    p.add_argument("--rollout-steps", type=cli.positive_int, default=7,
                    help="T; pick one no other loop has (the rollout's scan is found by it)")
     p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE", help="dotted config override")
     p.add_argument("--json", default=None)

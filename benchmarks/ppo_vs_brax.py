@@ -39,6 +39,8 @@ import time
 import jax
 import jax.numpy as jnp
 
+from gacl_jax import cli
+
 
 def evaluate_policy(env, tasks, act, key) -> dict:
     """Mean episode metrics of `act(obs [n, O], key) -> actions [n, A]` on `tasks`."""
@@ -115,14 +117,15 @@ def run_brax(cfg, train, eval_tasks, chunks: int, steps_per_chunk: int, seed: in
     return {"curve": curve, "first_chunk_s": chunk_s[0], "sps": per_chunk * len(steady) / sum(steady)}
 
 
+@cli.entry_point
 def main(argv=None) -> dict:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--env", choices=("nav", "quadruped"), default="nav")
     p.add_argument("--preset", default="paper", help="sizes (num_envs, rollout_steps, networks)")
     p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE", help="config override")
-    p.add_argument("--outer-steps", type=int, default=200, help="training length, in our outer steps")
-    p.add_argument("--evals", type=int, default=9, help="evaluation points, the untrained policy included")
-    p.add_argument("--eval-tasks", type=int, default=128)
+    p.add_argument("--outer-steps", type=cli.positive_int, default=200, help="training length, in our outer steps")
+    p.add_argument("--evals", type=cli.positive_int, default=9, help="evaluation points, the untrained policy included")
+    p.add_argument("--eval-tasks", type=cli.positive_int, default=128)
     p.add_argument("--seed", type=int, default=0, help="of both trainers")
     p.add_argument("--json", default=None)
     args = p.parse_args(argv)

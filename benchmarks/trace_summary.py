@@ -36,6 +36,8 @@ import pathlib
 import re
 import sys
 
+from gacl_jax import cli
+
 
 # event names of the CPU backend that are no op: its executor's and its thread pools' bookkeeping
 CPU_BOOKKEEPING = ("ThunkExecutor", "ThreadpoolListener", "SlinkyThreadPool")
@@ -133,11 +135,12 @@ def format_summary(s: dict, unit: str = "unit") -> str:
     return "\n".join(lines)
 
 
+@cli.entry_point
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("trace_dir")
-    p.add_argument("--per", type=float, default=1.0, help="divide the op counts by this (e.g. outer steps traced)")
-    p.add_argument("--top", type=int, default=10)
+    p.add_argument("--per", type=cli.positive_float, default=1.0, help="divide the op counts by this (e.g. outer steps traced)")
+    p.add_argument("--top", type=cli.positive_int, default=10)
     p.add_argument("--json", default=None)
     args = p.parse_args(argv)
     s = summarise(load_events(args.trace_dir), args.per, args.top)

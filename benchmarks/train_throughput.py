@@ -31,6 +31,8 @@ import time
 
 import jax
 
+from gacl_jax import cli
+
 sys.path.insert(0, __file__.rsplit("/", 1)[0])
 import trace_summary  # noqa: E402
 
@@ -99,17 +101,18 @@ def measure(env: str, method: str, num_envs: int, rollout_steps: int, outer_step
             "device": str(jax.devices()[0].device_kind), "profile": profile}
 
 
+@cli.entry_point
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--env", default="nav", choices=("nav", "quadruped"))
     p.add_argument("--methods", nargs="+", default=["gacl", "base"])
-    p.add_argument("--envs", nargs="+", type=int, default=[128, 1024])
-    p.add_argument("--rollout-steps", type=int, default=256)
-    p.add_argument("--outer-steps", type=int, default=3, help="outer steps per timed chunk")
-    p.add_argument("--repeats", type=int, default=3)
-    p.add_argument("--seeds", type=int, default=1)
+    p.add_argument("--envs", nargs="+", type=cli.positive_int, default=[128, 1024])
+    p.add_argument("--rollout-steps", type=cli.positive_int, default=256)
+    p.add_argument("--outer-steps", type=cli.positive_int, default=3, help="outer steps per timed chunk")
+    p.add_argument("--repeats", type=cli.positive_int, default=3)
+    p.add_argument("--seeds", type=cli.positive_int, default=1)
     p.add_argument("--reference", default=None, help=".npz of reference tasks (default: generated)")
-    p.add_argument("--devices", type=int, default=None,
+    p.add_argument("--devices", type=cli.positive_int, default=None,
                    help="shard the envs over this many devices (Config.num_devices; default: the plain program)")
     p.add_argument("--compare-plain", action="store_true",
                    help="with --devices: also time the plain program in the same process, and the ratio")

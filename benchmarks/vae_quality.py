@@ -36,6 +36,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import gacl_jax as gj
+from gacl_jax import cli
 from gacl_jax.tasks import barn, vae
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
@@ -138,6 +139,7 @@ def format_line(r: dict) -> str:
             f"{r['d_nav_ks']:.2f} | {r['train_s']:.0f} s")
 
 
+@cli.entry_point
 def main(argv=None) -> list[dict]:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -145,8 +147,8 @@ def main(argv=None) -> list[dict]:
                    help="VAEConfig overrides for every setting, e.g. steps=4000 synthetic_tasks=0")
     p.add_argument("--sweep", action="append", default=[], metavar="FIELD=V1,V2",
                    help="a VAEConfig field and its values; several --sweep run their product")
-    p.add_argument("--held-out", type=int, default=50, help="real maps held out of training")
-    p.add_argument("--prior", type=int, default=256, help="decodes of z ~ N(0, I) to score")
+    p.add_argument("--held-out", type=cli.positive_int, default=50, help="real maps held out of training")
+    p.add_argument("--prior", type=cli.positive_int, default=256, help="decodes of z ~ N(0, I) to score")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--data", type=pathlib.Path, default=None, help="barn_train.npz (default: shared/data/barn)")
     p.add_argument("--json", type=pathlib.Path, default=None, help="write all results here")

@@ -24,6 +24,8 @@ import sys
 
 import jax
 
+from gacl_jax import cli
+
 NAV_METRICS = ("success", "progress", "steps_success", "return", "speed", "collision", "timeout")
 QUADRUPED_METRICS = ("success", "distance", "footstep_efficiency", "return")
 
@@ -62,12 +64,13 @@ def table(rows: dict[str, dict], metrics: tuple[str, ...]) -> str:
     return "\n".join(lines)
 
 
+@cli.entry_point
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("runs", nargs="*", help="run folders, or folders of runs")
     p.add_argument("--env", choices=("nav", "quadruped"), default=None,
                    help="env when no run is given (controllers only); else taken from the runs")
-    p.add_argument("--tasks", type=int, default=1000, help="held-out generated tasks")
+    p.add_argument("--tasks", type=cli.positive_int, default=1000, help="held-out generated tasks")
     p.add_argument("--maps", default=None, help=".npz of maps to evaluate on instead (BARN format)")
     p.add_argument("--controllers", action="store_true", help="navigation: also straight_line and path_follower")
     p.add_argument("--level", type=float, action="append", default=None,
@@ -76,14 +79,24 @@ def main(argv=None) -> int:
     p.add_argument("--json", default=None)
     p.add_argument("--csv", default=None)
     args = p.parse_args(argv)
+    for flag, path in (("--json", args.json), ("--csv", args.csv)):
+        if path is not None and not pathlib.Path(path).absolute().parent.is_dir():
+            p.error(f"{flag} {path}: the folder {pathlib.Path(path).absolute().parent} does not exist")
 
     import gacl_jax as gj
     from gacl_jax import evaluate as ev
     from gacl_jax import experiment
+    from gacl_jax.checkpoint import CheckpointError
     from gacl_jax.controllers import CONTROLLERS
 
-    folders = run_folders(args.runs)
-    loaded = {str(f): experiment.load_agents(f) for f in folders}
+    loaded = {}
+    for folder in run_folders(args.runs):
+        try:
+            loaded[str(folder)] = experiment.load_agents(folder)
+        except CheckpointError as e:  # a run stopped before its first policy checkpoint, or a damaged one
+            print(f"warning: skipping {folder}: {e}", file=sys.stderr, flush=True)
+    if args.runs and not loaded and not args.controllers:
+        raise SystemExit("no run to evaluate: every run folder given was skipped (see the warnings above)")
     envs = {cfg.env for cfg, _ in loaded.values()} | ({args.env} if args.env else set())
     if len(envs) != 1:
         raise SystemExit(f"evaluate one env at a time, got {sorted(envs) or 'none (pass --env or runs)'}")

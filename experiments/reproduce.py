@@ -31,6 +31,8 @@ import sys
 import jax
 import numpy as np
 
+from gacl_jax import cli
+
 MAIN = ("base", "manual", "clutr", "dr", "gacl")
 ABLATIONS = ("gacl", "gacl_no_grounding", "gacl_no_task", "gacl_no_performance")
 OTHERS = ("paired", "plr", "accel", "gacl_plr")
@@ -51,9 +53,9 @@ def parse_args(argv=None):
     p.add_argument("--preset", choices=PRESETS, default="tiny")
     p.add_argument("--envs", nargs="+", choices=("nav", "quadruped"), default=["nav", "quadruped"])
     p.add_argument("--methods", nargs="+", choices=METHODS, default=list(METHODS))
-    p.add_argument("--seeds", type=int, default=1, help="seeds per method, trained together through vmap")
-    p.add_argument("--eval-tasks", type=int, default=None, help="held-out tasks (default: 32 at tiny, else 1000)")
-    p.add_argument("--video-steps", type=int, default=120, help="most frames of each rollout video")
+    p.add_argument("--seeds", type=cli.positive_int, default=1, help="seeds per method, trained together through vmap")
+    p.add_argument("--eval-tasks", type=cli.positive_int, default=None, help="held-out tasks (default: 32 at tiny, else 1000)")
+    p.add_argument("--video-steps", type=cli.positive_int, default=120, help="most frames of each rollout video")
     p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE", help="override for every run")
     p.add_argument("--out", default="results")
     p.add_argument("--overwrite", action="store_true",
@@ -62,16 +64,25 @@ def parse_args(argv=None):
     return p.parse_args(argv)
 
 
-def train_and_evaluate(env: str, method: str, args, out: pathlib.Path) -> dict:
-    """Train one method into out/<env>/<method> and evaluate it; returns {'cfg', 'evaluation',
+def configs(args) -> dict[str, dict[str, object]]:
+    """{env: {method: Config}} of every run, all built (and so checked) before any trains."""
+    import gacl_jax as gj
+    from gacl_jax.config import parse_overrides
+
+    overrides = parse_overrides(args.set)
+    return {env: {m: gj.Config.preset(env, args.preset, method=m, **overrides) for m in args.methods}
+            for env in args.envs}
+
+
+def train_and_evaluate(cfg, args, out: pathlib.Path) -> dict:
+    """Train one config into out/<env>/<method> and evaluate it; returns {'cfg', 'evaluation',
     'metrics', 'folder'}. A folder that already holds this exact run, finished and evaluated on
     the same number of tasks, is reused (so a reproduce that stopped goes on where it was); any
     other existing folder is an error unless --overwrite replaces it."""
     import gacl_jax as gj
     from gacl_jax import experiment
-    from gacl_jax.config import parse_overrides
 
-    cfg = gj.Config.preset(env, args.preset, method=method, **parse_overrides(args.set))
+    env, method = cfg.env, cfg.method
     folder = out / env / method
     num_tasks = args.eval_tasks or (32 if args.preset == "tiny" else 1000)
     if folder.exists():
@@ -207,13 +218,14 @@ def rollout_video(out: pathlib.Path, env_name: str, run: dict, max_steps: int) -
     viz.save_video(frames, out / f"rollout_{env_name}.gif", fps=max(1, round(1.0 / env.config.control_dt)))  # real time
 
 
+@cli.entry_point
 def main(argv=None) -> int:
     args = parse_args(argv)
+    cfgs = configs(args)
     out = pathlib.Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    runs: dict[str, dict] = {}
-    for env in args.envs:
-        runs[env] = {m: train_and_evaluate(env, m, args, out) for m in args.methods}
+    runs = {env: {m: train_and_evaluate(cfg, args, out) for m, cfg in env_cfgs.items()}
+            for env, env_cfgs in cfgs.items()}
     write_tables(out, runs)
     difficulty_figure(out, runs)
     for env, env_runs in runs.items():

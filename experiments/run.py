@@ -19,6 +19,8 @@ import time
 
 import jax
 
+from gacl_jax import cli
+
 
 def parse_args(argv=None):
     from gacl_jax.config import ENVS, METHODS, PRESETS
@@ -26,15 +28,17 @@ def parse_args(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--env", choices=ENVS, default="nav")
     p.add_argument("--method", choices=METHODS, default=None, help="default: the preset's (gacl)")
-    p.add_argument("--preset", choices=PRESETS, default="quick")
-    p.add_argument("--seeds", type=int, default=1, help="seeds trained together through vmap")
+    p.add_argument("--preset", choices=PRESETS, default=None,
+                   help="sizes; default by the backend: quick on a CPU (shows the pipeline learning), "
+                        "session on a GPU or TPU (a size that trains a robot)")
+    p.add_argument("--seeds", type=cli.positive_int, default=1, help="seeds trained together through vmap")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
                    help="override a config field, dotted (repeatable): --set vae.latent_dim=16")
     p.add_argument("--sweep", default=None, metavar="FIELD=V1,V2,...",
                    help="train every value of one hyperparameter (x --seeds) in one vmapped program: "
                         "curriculum.epsilon or a student PPO coefficient (learning_rate, ent_coef, ...)")
-    p.add_argument("--devices", type=int, default=None, metavar="N",
+    p.add_argument("--devices", type=cli.positive_int, default=None, metavar="N",
                    help="split the envs over the first N devices (config num_devices; default: the plain "
                         "one-device program); with --distributed: default every device of every process")
     p.add_argument("--distributed", action="store_true",
@@ -43,16 +47,18 @@ def parse_args(argv=None):
                         "JAX_NUM_PROCESSES and JAX_PROCESS_ID set")
     p.add_argument("--reference", default=None, help=".npz of the user's reference tasks (BARN format)")
     p.add_argument("--out", default=None, help="run folder (default runs/<env>-<method>-<time>)")
-    p.add_argument("--chunk", type=int, default=None, help="outer steps per compiled call (default: ~20 per run)")
-    p.add_argument("--checkpoint-every", type=int, default=5, help="chunks between checkpoints")
+    p.add_argument("--chunk", type=cli.positive_int, default=None,
+                   help="outer steps per compiled call (default: ~20 per run)")
+    p.add_argument("--checkpoint-every", type=cli.positive_int, default=5, help="chunks between checkpoints")
     p.add_argument("--resume", default=None, metavar="DIR", help="continue the run in DIR")
     p.add_argument("--time-limit", type=float, default=None, metavar="MINUTES",
                    help="checkpoint and stop after the chunk that ends past this wall time (--resume continues)")
     p.add_argument("--no-eval", action="store_true", help="skip the held-out evaluation at the end")
-    p.add_argument("--eval-tasks", type=int, default=100, help="held-out tasks of the final evaluation")
+    p.add_argument("--eval-tasks", type=cli.positive_int, default=100, help="held-out tasks of the final evaluation")
     return p.parse_args(argv)
 
 
+@cli.entry_point
 def main(argv=None) -> int:
     args = parse_args(argv)
     if args.distributed:  # before anything asks jax for its devices
@@ -69,19 +75,17 @@ def main(argv=None) -> int:
         out = pathlib.Path(args.resume)
         cfg = gj.Config.from_dict(experiment.load_run_config(out)["config"])
     else:
-        try:
-            overrides = parse_overrides(args.set)
-        except gj.ConfigError as e:
-            raise SystemExit(str(e))
+        if args.preset is None:
+            args.preset = default_preset(jax.default_backend())
+            print(f"preset {args.preset}: chosen for the {jax.default_backend()} backend (quick on a CPU, session "
+                  "on a GPU or TPU); --preset overrides it", flush=True)
+        overrides = parse_overrides(args.set)
         if args.method:
             overrides["method"] = args.method
         if args.devices is not None or args.distributed:
             overrides["num_devices"] = args.devices if args.devices is not None else jax.device_count()
-        try:
-            cfg = gj.Config.preset(args.env, args.preset, **overrides)
-            make_mesh(cfg.num_devices)  # too few devices: an error before a run folder is made
-        except gj.ConfigError as e:
-            raise SystemExit(f"config error: {e}")
+        cfg = gj.Config.preset(args.env, args.preset, **overrides)
+        make_mesh(cfg.num_devices)  # too few devices: an error before a run folder is made
         reference = None
         if args.reference:
             from gacl_jax.tasks.reference import load_reference
@@ -92,13 +96,10 @@ def main(argv=None) -> int:
         print(f"gacl-jax {gj.__version__} on {jax.default_backend()}: env={cfg.env} method={cfg.method} "
               f"preset={args.preset} envs={cfg.num_envs} T={cfg.rollout_steps} outer steps={cfg.num_outer_steps} "
               f"seeds={args.seeds} devices={cfg.num_devices or 'plain'} -> {out}", flush=True)
-        try:
-            sweep = parse_sweep(args.sweep)
-            result = experiment.run(cfg, out, seeds=args.seeds, seed=args.seed, chunk=chunk,
-                                    checkpoint_every=args.checkpoint_every, reference=reference,
-                                    reference_path=args.reference, time_limit=_seconds(args.time_limit), sweep=sweep)
-        except gj.ConfigError as e:
-            raise SystemExit(f"config error: {e}")
+        sweep = parse_sweep(args.sweep)
+        result = experiment.run(cfg, out, seeds=args.seeds, seed=args.seed, chunk=chunk,
+                                checkpoint_every=args.checkpoint_every, reference=reference,
+                                reference_path=args.reference, time_limit=_seconds(args.time_limit), sweep=sweep)
     if result["steps"] < cfg.num_outer_steps:  # stopped by --time-limit: evaluate the finished run, not this one
         print(f"stopped at outer step {result['steps']} of {cfg.num_outer_steps}: no held-out evaluation until "
               f"--resume {out} finishes the run")
@@ -107,15 +108,23 @@ def main(argv=None) -> int:
         record = {k: v for k, v in report.items() if k != "per_seed"}
         record["per_seed"] = {k: v.tolist() for k, v in report["per_seed"].items()}
         sweep = result["sweep"]
+        seeds = f"{args.seeds} seeds, mean ± std over seeds" if args.seeds > 1 else "1 seed"
+        title = f"held-out evaluation ({report['num_tasks']} tasks, {seeds})"
         if sweep is None:
-            print("held-out evaluation (%d tasks): " % report["num_tasks"] + _means(report))
+            print(f"{title}:\n{gj.evaluate.format_report(report, cfg.env, args.seeds)}")
         else:
             record["per_value"] = per_value_reports(report, sweep)
             for value, r in record["per_value"].items():
-                print(f"held-out evaluation ({report['num_tasks']} tasks), {sweep['field']}={value}: " + _means(r))
+                print(f"{title}, {sweep['field']}={value}:\n{gj.evaluate.format_report(r, cfg.env, args.seeds)}")
         (out / "evaluation.json").write_text(json.dumps(record, indent=2))
     print(f"results in {out}")
     return 0
+
+
+def default_preset(backend: str) -> str:
+    """The preset a run without --preset gets on `backend` (jax.default_backend()): quick on a CPU,
+    where session would take hours, and session on an accelerator, where quick learns little."""
+    return "quick" if backend == "cpu" else "session"
 
 
 def initialize_distributed() -> None:
@@ -153,10 +162,6 @@ def per_value_reports(report, sweep):
         r = ev.report({k: v[i * seeds:(i + 1) * seeds] for k, v in report["per_seed"].items()}, report["num_tasks"])
         out[repr(x)] = {k: r[k] for k in r if k != "per_seed"}
     return out
-
-
-def _means(report):
-    return ", ".join(f"{k} {report['mean'][k]:.3f}±{report['std'][k]:.3f}" for k in sorted(report["mean"]))
 
 
 def _seconds(minutes):

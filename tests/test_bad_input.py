@@ -21,12 +21,13 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import gacl_jax as gj
-from gacl_jax import checkpoint, experiment
+from gacl_jax import checkpoint, domains, experiment
 from gacl_jax.agents.ppo import PPOConfig
 from gacl_jax.curriculum.teacher import CurriculumConfig
 from gacl_jax.tasks import barn, reference, terrain, vae
 
 ConfigError, TaskError, CheckpointError = gj.ConfigError, gj.TaskError, checkpoint.CheckpointError
+RunFolderError = experiment.RunFolderError
 DOC = pathlib.Path(__file__).resolve().parents[1] / "docs" / "bad_input.md"
 S = barn.GRID_SIZE
 TC = terrain.TerrainConfig()
@@ -79,9 +80,9 @@ def npz(tmp, **arrays):
     return path
 
 
-def not_an_npz(tmp):
+def not_an_npz(tmp, content=b"random bytes, not a zip archive"):
     path = tmp / "garbage.npz"
-    path.write_bytes(b"not a zip archive")
+    path.write_bytes(content)
     return path
 
 
@@ -131,6 +132,44 @@ def empty_folder(tmp):
 def run_folder_without_config(tmp):
     (tmp / "run" / experiment.CHECKPOINT_DIR).mkdir(parents=True)
     return tmp / "run"
+
+
+def policy_folder(tmp):
+    """A run folder of the tiny nav config holding an untrained student as its policy."""
+    from gacl_jax.agents import networks, ppo
+
+    out = tmp / "run"
+    out.mkdir()
+    experiment.save_run_config(out, NAV, seeds=1, seed=0, chunk=1, checkpoint_every=1, reference=None)
+    env = nav_env()
+    network = networks.make_network(NAV.student, env.action_size)
+    agent = ppo.init_agent(NAV.student, network, jax.random.key(0), env.observation_size)
+    checkpoint.save(out / experiment.POLICY_DIR, 1, jax.tree.map(lambda x: x[None], agent), {"step": 1})
+    return out
+
+
+@functools.cache
+def nav_env():
+    return domains.make_env(NAV)
+
+
+@functools.cache
+def quad_env():
+    return domains.make_env(QUAD)
+
+
+def one_task(tasks, i=0):
+    return jax.tree.map(lambda x: x[i], tasks)
+
+
+def env_state(env, batch=()):
+    """An env state as far as `step` looks at it before it steps: obs [*batch, observation_size]
+    (what `env.reset`, or `jax.vmap(env.reset)` for a batch, returns)."""
+    from gacl_jax.envs.base import State
+
+    zeros = np.zeros(batch, np.float32)
+    return State(data=None, obs=np.zeros((*batch, env.observation_size), np.float32), reward=zeros, done=zeros,
+                 metrics={}, info={}, task=None, next_task=None)
 
 
 @functools.cache
@@ -187,6 +226,12 @@ TABLE = [
     ("config", "a section set to a value", lambda t: tiny(vae=16), ConfigError, "vae: is a section"),
     ("config", "a command-line value of the wrong type", lambda t: tiny(num_envs="many"), ConfigError,
      "num_envs: cannot read 'many' as int"),
+    ("config", "experiment.run with seeds = 0", lambda t: experiment.run(NAV, t / "run", seeds=0), ConfigError,
+     "seeds: must be > 0, got 0"),
+    ("config", "experiment.run with a negative chunk", lambda t: experiment.run(NAV, t / "run", chunk=-1),
+     ConfigError, "chunk: must be > 0, got -1"),
+    ("config", "experiment.run with checkpoint_every = 0",
+     lambda t: experiment.run(NAV, t / "run", checkpoint_every=0), ConfigError, "checkpoint_every: must be > 0, got 0"),
     ("config", "latent size that does not match a loaded VAE",
      lambda t: vae.load_vae(saved_vae(t), tiny(**{"vae.latent_dim": 16})), ConfigError,
      "vae.latent_dim: the VAE checkpoint at"),
@@ -236,7 +281,11 @@ TABLE = [
     ("tasks", "reference file missing", lambda t: reference.load_reference(t / "missing.npz"), TaskError,
      "reference file not found"),
     ("tasks", "reference file that is not an .npz", lambda t: reference.load_reference(not_an_npz(t)), TaskError,
-     "cannot be read as an .npz file"),
+     "garbage.npz: cannot be read as an .npz file: it is not a zip archive"),
+    ("tasks", "reference file that is text", lambda t: reference.load_reference(not_an_npz(t, b"grids = 0\n")),
+     TaskError, "garbage.npz: cannot be read as an .npz file: it is not a zip archive"),
+    ("tasks", "an empty reference file", lambda t: reference.load_reference(not_an_npz(t, b"")), TaskError,
+     "garbage.npz: cannot be read as an .npz file: the file is empty (0 bytes)"),
     ("tasks", "reference .npz without 'grids'", lambda t: reference.load_reference(npz(t, maps=np.zeros((2, S, S)))),
      TaskError, "missing key 'grids'"),
     ("tasks", "reference .npz with 'paths' but no 'path_lengths'",
@@ -280,6 +329,30 @@ TABLE = [
      lambda t: reference.check_reference(QUAD, terrain_reference(floor=with_entry(terrain_reference().floor,
                                                                                   (1, 3, 4), np.nan))),
      TaskError, "reference: floor: 1 non-finite values (NaN or inf), first at index (1, 3, 4)"),
+    # envs and policies: API misuse
+    ("envs", "a batch of tasks to the nav env's reset",
+     lambda t: nav_env().reset(jax.random.key(0), nav_reference(2)), TaskError,
+     "task.grid: expected shape (30, 30), got (2, 30, 30) (reset takes one task; vmap it over a batch)"),
+    ("envs", "a batch of tasks to the quadruped's reset",
+     lambda t: quad_env().reset(jax.random.key(0), terrain_reference(2)), TaskError,
+     f"task.floor: expected shape ({NX}, {NY}), got (2, {NX}, {NY}) (reset takes one task; vmap it over a batch)"),
+    ("envs", "a navigation task to the quadruped's reset",
+     lambda t: quad_env().reset(jax.random.key(0), one_task(nav_reference())), TaskError,
+     "task: has no field 'floor'; expected a gacl_jax.tasks.terrain.TerrainTask, got NavTask"),
+    ("envs", "a quadruped task to the nav env's reset",
+     lambda t: nav_env().reset(jax.random.key(0), one_task(terrain_reference())), TaskError,
+     "task: has no field 'grid'; expected a gacl_jax.tasks.barn.NavTask, got TerrainTask"),
+    ("envs", "a batch of nav states with one env's action",
+     lambda t: nav_env().step(env_state(nav_env(), (4,)), np.zeros(2)), ValueError,
+     "step: the state is a batch [4] of envs"),
+    ("envs", "a batch of quadruped states with one env's action",
+     lambda t: quad_env().step(env_state(quad_env(), (4,)), np.zeros(12)), ValueError,
+     "step: the state is a batch [4] of envs"),
+    ("envs", "an action of the wrong shape", lambda t: quad_env().step(env_state(quad_env()), np.zeros(11)),
+     ValueError, "step: action must have shape (12,) per env (vmap step over a batch), got (11,)"),
+    ("envs", "observations of the wrong size to a loaded policy",
+     lambda t: gj.load_policy(policy_folder(t))(np.zeros((729, 1), np.float32)), ValueError,
+     f"policy: obs must have shape [..., {nav_env().observation_size}] (the nav env's observation), got [729, 1]"),
     # checkpoints
     ("checkpoints", "a missing checkpoint folder", lambda t: checkpoint.restore(t / "nope", ck_state()),
      CheckpointError, "does not exist"),
@@ -310,9 +383,11 @@ TABLE = [
      lambda t: checkpoint.save(saved(t, steps=(1, 4)), 2, ck_state()), CheckpointError,
      "already holds step 4; cannot save step 2"),
     ("checkpoints", "resuming a folder that is not a run", lambda t: experiment.resume(run_folder_without_config(t)),
-     FileNotFoundError, "not a gacl-jax run folder"),
+     RunFolderError, "not a gacl-jax run folder"),
+    ("checkpoints", "resuming a folder that does not exist", lambda t: experiment.resume(t / "nothing"),
+     RunFolderError, "nothing/config.json not found: not a gacl-jax run folder"),
     ("checkpoints", "a policy from a folder that is not a run", lambda t: gj.load_policy(t / "nothing"),
-     FileNotFoundError, "not a gacl-jax run folder"),
+     RunFolderError, "not a gacl-jax run folder"),
 ]
 
 
@@ -371,7 +446,9 @@ def render_doc() -> str:
              "Generated from `TABLE` in tests/test_bad_input.py (`python tests/test_bad_input.py`), where each row",
              "is also a test. Every error is raised outside jit, naming the field or the problem; config errors",
              "before anything is traced. `ConfigError` and `TaskError` are `gacl_jax.ConfigError` /",
-             "`gacl_jax.TaskError` (both `ValueError`s), `CheckpointError` is `gacl_jax.checkpoint.CheckpointError`.",
+             "`gacl_jax.TaskError` (both `ValueError`s), `CheckpointError` is `gacl_jax.checkpoint.CheckpointError`,",
+             "`RunFolderError` is `gacl_jax.experiment.RunFolderError` (a `FileNotFoundError`); all four are",
+             "`gacl_jax.GaclError`s, which the command-line scripts print as one line (`gacl_jax.cli`).",
              "Reference sets given in memory are checked by `gacl_jax.tasks.reference.check_reference(cfg, tasks)`.",
              "Faults during a run (NaN/inf, a killed process, a failed save) are covered in tests/test_faults.py:",
              "`experiment.NonFiniteError` names the agent and the outer step; the last good checkpoint stays.", ""]
@@ -548,3 +625,115 @@ def test_command_line_overrides_parse_or_name_the_bad_item():
     assert (cfg.num_envs, cfg.nav.collision) == (8, "scene")
     with pytest.raises(gj.ConfigError, match="FIELD=VALUE, got 'num_envs'"):
         parse_overrides(["num_envs"])
+
+
+# ---- the command lines -----------------------------------------------------------------------
+# Every script's main(argv) is called in-process: the errors come before anything compiles.
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+SCRIPTS = [("experiments", name) for name in ("run", "evaluate", "reproduce")] + \
+          [("benchmarks", p.stem) for p in sorted((ROOT / "benchmarks").glob("*.py"))]
+
+
+@pytest.mark.parametrize("folder, name", SCRIPTS, ids=[f"{f}/{n}" for f, n in SCRIPTS])
+def test_every_script_main_goes_through_the_shared_entry_point(folder, name):
+    assert "\n@cli.entry_point\ndef main(" in (ROOT / folder / f"{name}.py").read_text()
+
+
+def npz_without_grids(tmp):
+    return npz(tmp, maps=np.zeros((2, S, S), np.uint8))
+
+
+CLI_ERRORS = [
+    ("run", lambda t: ["--preset", "tiny", "--reference", str(not_an_npz(t)), "--out", str(t / "run")],
+     "run.py: TaskError: {t}/garbage.npz: cannot be read as an .npz file: it is not a zip archive"),
+    ("run", lambda t: ["--preset", "tiny", "--reference", str(npz_without_grids(t)), "--out", str(t / "run")],
+     "run.py: TaskError: {t}/reference.npz: missing key 'grids'"),
+    ("run", lambda t: ["--resume", str(t / "run")], "run.py: RunFolderError: {t}/run/config.json not found"),
+    ("run", lambda t: ["--preset", "tiny", "--set", "num_envs=-3", "--out", str(t / "run")],
+     "run.py: ConfigError: num_envs: must be > 0, got -3"),
+    ("reproduce", lambda t: ["--set", "num_envs=-3", "--out", str(t / "run")],
+     "reproduce.py: ConfigError: num_envs: must be > 0, got -3"),
+    ("reproduce", lambda t: ["--envs", "nav", "--methods", "base", "gacl", "--set", "vae.latent_dim=0", "--out",
+                             str(t / "run")], "reproduce.py: ConfigError: vae.latent_dim: must be > 0"),
+    ("evaluate", lambda t: ["--env", "nav", "--maps", str(not_an_npz(t, b""))],
+     "evaluate.py: TaskError: {t}/garbage.npz: cannot be read as an .npz file: the file is empty (0 bytes)"),
+]
+
+
+@pytest.mark.parametrize("script, argv, message", CLI_ERRORS, ids=[f"{s}: {m.split(': ', 2)[-1][:40]}"
+                                                                   for s, _, m in CLI_ERRORS])
+def test_library_errors_end_a_script_in_one_line(tmp_path, script, argv, message):
+    """A gacl_jax.GaclError becomes SystemExit(one line): Python prints that line to stderr, no
+    traceback, exit status 1; nothing is written."""
+    import scripts
+
+    with pytest.raises(SystemExit) as info:
+        scripts.load(script).main(argv(tmp_path))
+    assert isinstance(info.value.code, str) and "\n" not in info.value.code
+    assert info.value.code.startswith(message.format(t=tmp_path)), info.value.code
+    assert not (tmp_path / "run").exists()
+
+
+def test_other_exceptions_keep_their_traceback():
+    from gacl_jax import cli
+
+    def main(argv=None):
+        raise ZeroDivisionError("a bug")
+
+    with pytest.raises(ZeroDivisionError):
+        cli.entry_point(main)([])
+
+
+BAD_COUNTS = [("run", "--seeds", "0"), ("run", "--seeds", "-2"), ("run", "--chunk", "-1"),
+              ("run", "--checkpoint-every", "0"), ("run", "--eval-tasks", "0"), ("run", "--devices", "0"),
+              ("run", "--seeds", "two"), ("reproduce", "--seeds", "0"), ("reproduce", "--eval-tasks", "-5"),
+              ("evaluate", "--tasks", "0")]
+
+
+@pytest.mark.parametrize("script, flag, value", BAD_COUNTS, ids=[f"{s} {f} {v}" for s, f, v in BAD_COUNTS])
+def test_command_line_counts_are_checked_while_parsing(tmp_path, capsys, script, flag, value):
+    """argparse refuses them, naming the flag (exit status 2), before a run folder is made."""
+    import scripts
+
+    argv = [flag, value, "--out", str(tmp_path / "run")] if script != "evaluate" else [flag, value]
+    with pytest.raises(SystemExit) as info:
+        scripts.load(script).main(argv)
+    assert info.value.code == 2
+    shown = value if value.lstrip("-").isdigit() else repr(value)
+    assert f"argument {flag}: must be an integer > 0, got {shown}" in capsys.readouterr().err
+    assert not (tmp_path / "run").exists()
+
+
+def test_evaluate_checks_its_output_folders_first(tmp_path, capsys):
+    import scripts
+
+    for flag in ("--json", "--csv"):
+        with pytest.raises(SystemExit) as info:
+            scripts.load("evaluate").main(["--env", "nav", "--controllers", flag, str(tmp_path / "missing" / "out")])
+        assert info.value.code == 2
+        assert f"{flag} {tmp_path}/missing/out: the folder {tmp_path}/missing does not exist" in capsys.readouterr().err
+
+
+def test_run_chooses_its_default_preset_by_backend(tmp_path, capsys):
+    import scripts
+
+    run = scripts.load("run")
+    assert (run.default_preset("cpu"), run.default_preset("gpu"), run.default_preset("tpu")) == \
+        ("quick", "session", "session")
+    with pytest.raises(SystemExit, match="num_envs: must be > 0"):  # stops right after the choice
+        run.main(["--set", "num_envs=-3", "--out", str(tmp_path / "run")])
+    assert "preset quick: chosen for the cpu backend (quick on a CPU, session on a GPU or TPU); --preset overrides" \
+        in capsys.readouterr().out
+    assert run.parse_args(["--preset", "quick"]).preset == "quick"
+
+
+def test_no_warp_noise_on_start():
+    """MJX's probe for its optional warp backend prints nothing (run.py --help imports the library)."""
+    import subprocess
+    import sys
+
+    done = subprocess.run([sys.executable, str(ROOT / "experiments" / "run.py"), "--help"], capture_output=True,
+                          text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    assert "warp" not in done.stdout + done.stderr and done.stdout.startswith("usage: run.py")

@@ -5,6 +5,7 @@ One tiny Base RL run folder is trained once per module and shared (Base RL compi
 GACL's pipeline is covered by test_train.py and by the slow full reproduce test."""
 import csv
 import json
+import pathlib
 
 import jax
 import numpy as np
@@ -18,6 +19,7 @@ from gacl_jax import controllers, domains, experiment
 from gacl_jax import evaluate as ev
 
 OUTER_STEPS = 4
+ROOT = pathlib.Path(__file__).resolve().parents[1]
 
 
 
@@ -101,19 +103,57 @@ def test_load_policy_is_the_trained_student(base_run):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))  # both [seeds, ...]
 
 
+def test_the_final_table_puts_the_paper_metrics_first_and_no_spread_for_one_seed():
+    per_seed = {m: np.array([0.5]) for m in ("return", "overflow", "speed", "success", "timeout", "collision",
+                                             "progress", "steps_success", "finished", "nan_actions", "length")}
+    lines = ev.format_report(ev.report(per_seed, 10), "nav", seeds=1).splitlines()
+    assert [line.split()[0] for line in lines] == [*ev.PAPER_METRICS["nav"], "-" * len("steps_success"), "finished",
+                                                   "length", "nan_actions", "overflow", "return"]
+    assert len({len(line) for line in lines if "--" not in line}) == 1 and "±" not in "".join(lines)  # aligned
+    two = ev.format_report(ev.report({"success": np.array([0.4, 0.6]), "return": np.array([1.0, 3.0])}, 10),
+                           "quadruped", seeds=2)
+    assert two.splitlines() == ["  success      0.500 ± 0.100", "  return       2.000 ± 1.000"]
+
+
+def test_the_readme_explains_every_field_of_the_results():
+    """Each metric an evaluation reports, for both envs, has a row in README.md's "Reading the
+    results"."""
+    readme = (ROOT / "README.md").read_text()
+    section = readme.split("## Reading the results", 1)[1].split("\n## ", 1)[0]
+    reported = {"steps_success", "finished"}  # evaluate._summarise and run_episodes add these
+    for env_name in ("nav", "quadruped"):
+        cfg = gj.Config.preset(env_name, "tiny")
+        env = domains.make_env(cfg)
+        task = jax.tree.map(lambda x: x[0], env.sample_target_tasks(jax.random.PRNGKey(0), 1))
+        reported |= set(jax.eval_shape(env.reset, jax.random.PRNGKey(0), task).metrics)
+    missing = sorted(m for m in reported if f"| `{m}` |" not in section)
+    assert not missing, f"README.md's 'Reading the results' does not explain {missing}"
+    for word in ("difficulty", "regret", "D_nav", "D_loc"):
+        assert word in section
+
+
 def test_evaluate_module_and_function_both_callable():
     assert callable(gj.evaluate) and gj.evaluate.report is ev.report
 
 
 def test_evaluate_cli_on_a_folder_of_runs(base_run, tmp_path, capsys):
+    """Every run of the folders given is evaluated; one without a policy (stopped before its first
+    checkpoint) is skipped with a warning, the others go on."""
     out, _ = base_run
+    unfinished = tmp_path / "runs" / "unfinished"
+    unfinished.mkdir(parents=True)
+    (unfinished / experiment.CONFIG_FILE).write_text((out / experiment.CONFIG_FILE).read_text())
     path = tmp_path / "eval.json"
-    scripts.load("evaluate").main([str(out.parent), "--tasks", "4", "--json", str(path), "--csv", str(tmp_path / "eval.csv")])
+    scripts.load("evaluate").main([str(unfinished.parent), str(out.parent), "--tasks", "4", "--json", str(path),
+                                   "--csv", str(tmp_path / "eval.csv")])
     results = json.loads(path.read_text())["results"]
     assert set(results) == {str(out)}
     r = results[str(out)]
     assert 0.0 <= r["mean"]["success"] <= 1.0 and r["num_tasks"] == 4
-    assert "| policy |" in capsys.readouterr().out
+    shown = capsys.readouterr()
+    assert "| policy |" in shown.out
+    assert f"warning: skipping {unfinished}: checkpoint folder {unfinished / experiment.POLICY_DIR} does not exist" \
+        in shown.err
     assert len((tmp_path / "eval.csv").read_text().splitlines()) == 1 + 1
 
 

@@ -6,9 +6,12 @@
     out = jax.jit(train)(jax.random.key(0))
     report = gj.evaluate(cfg, out.state, jax.random.key(1))
 """
+import contextlib
 import importlib
 import importlib.metadata
+import io
 import os
+import sys
 
 __version__ = "0.1.0"
 
@@ -35,9 +38,25 @@ def _set_xla_defaults() -> None:
 
 _set_xla_defaults()
 
+
+def _import_mjx_quietly() -> None:
+    """Import MJX with its probe for the optional warp backend kept quiet: where warp is not
+    installed, that import prints "Failed to import warp: No module named 'warp'" (and the same
+    for mujoco_warp) to stdout in every process. Those two lines are dropped; anything else MJX
+    prints (a warp that is installed but fails, say) passes through."""
+    printed = io.StringIO()
+    with contextlib.redirect_stdout(printed):
+        import mujoco.mjx  # noqa: F401
+    for line in printed.getvalue().splitlines(keepends=True):
+        if not line.rstrip().endswith("No module named 'warp'"):
+            sys.stdout.write(line)
+
+
+_import_mjx_quietly()
+
 from gacl_jax import envs, tasks  # noqa: E402
 from gacl_jax.config import Config  # noqa: E402
-from gacl_jax.validation import ConfigError, TaskError  # noqa: E402
+from gacl_jax.validation import ConfigError, GaclError, TaskError  # noqa: E402
 
 # The training stack is imported on first use, so `import gacl_jax` stays light.
 _LAZY = {"make_train": "gacl_jax.train", "TrainOutput": "gacl_jax.train", "TrainState": "gacl_jax.train",
@@ -50,5 +69,5 @@ def __getattr__(name):
     raise AttributeError(f"module 'gacl_jax' has no attribute {name!r}")
 
 
-__all__ = ["Config", "ConfigError", "TaskError", "TrainOutput", "TrainState", "envs", "evaluate", "load_policy",
-           "make_train", "tasks", "__version__"]
+__all__ = ["Config", "ConfigError", "GaclError", "TaskError", "TrainOutput", "TrainState", "envs", "evaluate",
+           "load_policy", "make_train", "tasks", "__version__"]

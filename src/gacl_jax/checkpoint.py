@@ -17,8 +17,10 @@ import jax
 import numpy as np
 import orbax.checkpoint as ocp
 
+from gacl_jax.validation import GaclError
 
-class CheckpointError(RuntimeError):
+
+class CheckpointError(GaclError, RuntimeError):
     """A checkpoint folder is missing, corrupt, or does not match what is being restored."""
 
 

@@ -18,8 +18,13 @@ import numpy as np
 from gacl_jax import domains
 from gacl_jax.agents import networks, ppo
 from gacl_jax.config import Config
+from gacl_jax.validation import ConfigError
 
 DEFAULT_NUM_TASKS = 1000
+# The paper's metrics of each env, in its tables' order; a report's other fields come after them
+# (README.md, "Reading the results", says what each one is).
+PAPER_METRICS = {"nav": ("success", "collision", "timeout", "progress", "steps_success", "speed"),
+                 "quadruped": ("success", "distance", "footstep_efficiency", "return")}
 
 
 def held_out_tasks(cfg: Config, num_tasks: int = DEFAULT_NUM_TASKS, reference: Any = None,
@@ -30,9 +35,9 @@ def held_out_tasks(cfg: Config, num_tasks: int = DEFAULT_NUM_TASKS, reference: A
     same seed gives the same terrain features at every level, only their amplitudes differ."""
     if level is not None:
         if cfg.env != "quadruped":
-            raise ValueError(f"level: difficulty levels belong to the quadruped's terrain generator, not to {cfg.env!r}")
+            raise ConfigError(f"level: difficulty levels belong to the quadruped's terrain generator, not to {cfg.env!r}")
         if not 0.0 <= float(level) <= 1.0:
-            raise ValueError(f"level: must be in [0, 1], got {level}")
+            raise ConfigError(f"level: must be in [0, 1], got {level}")
     return _held_out(domains.make(cfg, reference), num_tasks, level)
 
 
@@ -189,7 +194,7 @@ def evaluate_controller(cfg: Config, name: str, key: jax.Array, tasks: Any = Non
     from gacl_jax.train import raw_key
 
     if cfg.env != "nav":
-        raise ValueError(f"controllers exist for the navigation env only, got env={cfg.env!r}")
+        raise ConfigError(f"controllers exist for the navigation env only, got env={cfg.env!r}")
     domain = domains.make(cfg, reference)
     if tasks is None:
         tasks = _held_out(domain, num_tasks)
@@ -212,6 +217,21 @@ def report(per_seed: dict, num_tasks: int, resamples: int = 2000) -> dict:
         out["iqm"][name] = float(_interquartile_mean(x))
         out["ci95"][name] = [float(np.percentile(means, 2.5)), float(np.percentile(means, 97.5))]
     return out
+
+
+def format_report(report: dict, env: str, seeds: int) -> str:
+    """`report` (of `seeds` seeds) as an aligned text table, one metric a line: the paper's
+    metrics of `env` (PAPER_METRICS) first, then the report's other fields; the mean over seeds
+    with `± std`, or the value alone for one seed."""
+    first = [m for m in PAPER_METRICS[env] if m in report["mean"]]
+    rest = sorted(m for m in report["mean"] if m not in first)
+    width = max(map(len, first + rest))
+
+    def line(m):
+        spread = f" ± {report['std'][m]:.3f}" if seeds > 1 else ""
+        return f"  {m:<{width}}  {report['mean'][m]:>9.3f}{spread}"
+
+    return "\n".join([*map(line, first), *([f"  {'-' * width}"] if rest else []), *map(line, rest)])
 
 
 def _interquartile_mean(x: np.ndarray) -> float:

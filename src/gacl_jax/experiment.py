@@ -29,7 +29,7 @@ import gacl_jax
 from gacl_jax import checkpoint
 from gacl_jax.config import Config
 from gacl_jax.train import check_hparams, make_train, sweep_field
-from gacl_jax.validation import require
+from gacl_jax.validation import GaclError, positive, require
 
 CONFIG_FILE = "config.json"
 METRICS_FILE = "metrics.csv"
@@ -40,8 +40,12 @@ SWEEP_FILE = "sweep_summary.json"
 PROGRESS_KEYS = ("student/return", "student/success", "difficulty", "regret")
 
 
-class NonFiniteError(RuntimeError):
+class NonFiniteError(GaclError, RuntimeError):
     """Training produced NaN or inf; the last good checkpoint stays in the run folder."""
+
+
+class RunFolderError(GaclError, FileNotFoundError):
+    """A folder given as a run folder is missing or holds no config.json."""
 
 
 def save_run_config(out_dir: pathlib.Path, cfg: Config, seeds: int, seed: int, chunk: int,
@@ -55,7 +59,7 @@ def save_run_config(out_dir: pathlib.Path, cfg: Config, seeds: int, seed: int, c
 def load_run_config(out_dir: str | pathlib.Path) -> dict:
     path = pathlib.Path(out_dir) / CONFIG_FILE
     if not path.exists():
-        raise FileNotFoundError(f"{path} not found: not a gacl-jax run folder")
+        raise RunFolderError(f"{path} not found: not a gacl-jax run folder")
     return json.loads(path.read_text())
 
 
@@ -72,7 +76,11 @@ def run(cfg: Config, out_dir: str | pathlib.Path, seeds: int = 1, seed: int = 0,
     sweep: {'field': a SWEEPABLE field (or its last part), 'values': [v1, v2, ...]}: train every
     value with the same `seeds` seeds, values x seeds runs in one program (state and metrics:
     run r has value r // seeds and seed r % seeds).
+    seeds, chunk and checkpoint_every must be integers > 0: `ConfigError` naming the argument
+    otherwise, before anything is written or compiled.
     """
+    for name, value in (("seeds", seeds), ("chunk", chunk), ("checkpoint_every", checkpoint_every)):
+        positive(name, value, integer=True)
     out = pathlib.Path(out_dir)
     sweep = check_sweep(cfg, sweep)
     if checkpoint.steps(out / CHECKPOINT_DIR):

@@ -4,11 +4,16 @@ from __future__ import annotations
 import math
 
 
-class ConfigError(ValueError):
+class GaclError(Exception):
+    """Base of the library's own errors (bad input, a bad file or run folder, a failed run): the
+    message says what is wrong, so a command line shows it as one line (`gacl_jax.cli`)."""
+
+
+class ConfigError(GaclError, ValueError):
     """A config value is wrong; the message names the field."""
 
 
-class TaskError(ValueError):
+class TaskError(GaclError, ValueError):
     """A task (map or heightmap) given to the library is malformed; the message says how."""
 
 

@@ -76,14 +76,19 @@ def check_reference(cfg, tasks):
 
 
 def _read_npz(path: pathlib.Path) -> dict[str, np.ndarray]:
-    """All arrays of the .npz at `path`; TaskError when it is missing or unreadable."""
+    """All arrays of the .npz at `path`; TaskError naming the path when it is missing, empty,
+    not an .npz (a zip archive of .npy files) or unreadable."""
     if not path.is_file():
         raise v.TaskError(f"reference file not found: {path}")
+    if path.stat().st_size == 0:
+        raise v.TaskError(f"{path}: cannot be read as an .npz file: the file is empty (0 bytes)")
+    if not zipfile.is_zipfile(path):
+        raise v.TaskError(f"{path}: cannot be read as an .npz file: it is not a zip archive (np.savez writes one)")
     try:
         with np.load(path, allow_pickle=False) as f:
             return {name: f[name] for name in f.files}
-    except (OSError, ValueError, zipfile.BadZipFile) as e:
-        raise v.TaskError(f"{path}: cannot be read as an .npz file ({e})") from e
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as e:
+        raise v.TaskError(f"{path}: cannot be read as an .npz file ({type(e).__name__}: {e})") from None
 
 
 def load_reference(path, *, drop_unsolvable: bool = False,

@@ -1,0 +1,57 @@
+"""What the command-line scripts (experiments/*.py, benchmarks/*.py) share: the library's errors
+as one line, and argparse types that check numbers while the arguments are parsed, before any
+work starts.
+
+    @cli.entry_point
+    def main(argv=None) -> int: ...
+
+    p.add_argument("--seeds", type=cli.positive_int, default=1)
+"""
+from __future__ import annotations
+
+import argparse
+import functools
+import inspect
+import math
+import pathlib
+
+from gacl_jax.validation import GaclError
+
+
+def entry_point(main):
+    """`main(argv)` of a script, with the library's own errors (`gacl_jax.GaclError`: a bad config,
+    task, file, checkpoint or run folder, a run that went non-finite) ending it as one line on
+    stderr, `<script>: <error class>: <message>`, and exit status 1 (`SystemExit`). Any other
+    exception keeps its traceback: it is a bug."""
+    script = pathlib.Path(inspect.getfile(main)).name
+
+    @functools.wraps(main)
+    def wrapped(argv=None):
+        try:
+            return main(argv)
+        except GaclError as e:
+            raise SystemExit(f"{script}: {type(e).__name__}: {e}") from None
+
+    return wrapped
+
+
+def positive_int(text: str) -> int:
+    """argparse type: an integer > 0 (argparse's error names the flag)."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be an integer > 0, got {text!r}") from None
+    if value <= 0:
+        raise argparse.ArgumentTypeError(f"must be an integer > 0, got {value}")
+    return value
+
+
+def positive_float(text: str) -> float:
+    """argparse type: a finite number > 0 (argparse's error names the flag)."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a number > 0, got {text!r}") from None
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"must be a finite number > 0, got {text}")
+    return value
