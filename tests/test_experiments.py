@@ -17,6 +17,7 @@ import gacl_jax as gj
 import scripts
 from gacl_jax import controllers, domains, experiment
 from gacl_jax import evaluate as ev
+from gacl_jax.tasks import barn
 
 OUTER_STEPS = 4
 ROOT = pathlib.Path(__file__).resolve().parents[1]
@@ -167,6 +168,35 @@ def test_controllers_on_held_out_maps():
     straight = ev.evaluate_controller(cfg, "straight_line", jax.random.PRNGKey(0), tasks=tasks)["mean"]
     assert follower["success"] >= 0.75 and follower["collision"] <= 0.25
     assert follower["progress"] > straight["progress"]
+
+
+def test_the_planned_path_has_no_long_leg():
+    """Consecutive path points are at most a cell's diagonal apart, the legs from the start into
+    the field and out of it to the goal included (undivided, they put the pursuit target metres
+    ahead and the arc cut the field's entry corner), and the path runs from start to goal."""
+    grids = np.zeros((3, barn.GRID_SIZE, barn.GRID_SIZE), np.uint8)
+    grids[:, list(barn.WALL_ROWS)] = 1
+    grids[1, 1:12, 10] = grids[2, 18:29, 20] = 1  # a wall to drive round
+    tasks = barn.make_tasks(jax.numpy.asarray(grids))
+    points = np.asarray(jax.vmap(controllers.path_points)(tasks))
+    steps = np.linalg.norm(np.diff(points, axis=1), axis=-1)
+    assert steps.max() <= barn.CELL_SIZE * np.sqrt(2) + 1e-6
+    np.testing.assert_allclose(points[:, 0], np.asarray(tasks.start)[:, :2])
+    np.testing.assert_allclose(points[:, -1], np.asarray(tasks.goal))
+
+
+# the real maps on which the follower with undivided first and last legs hit an obstacle at the
+# field's entry (success 0.972 on the 250 before the fix)
+ENTRY_COLLISIONS = [114, 122, 134, 142, 194, 204, 213]
+
+
+@pytest.mark.slow
+def test_path_follower_crosses_the_real_maps_it_collided_on(barn_npz):
+    from gacl_jax.tasks.reference import load_reference
+
+    tasks = jax.tree.map(lambda x: x[np.array(ENTRY_COLLISIONS)], load_reference(barn_npz))
+    result = ev.evaluate_controller(_cfg(), "path_follower", jax.random.PRNGKey(0), tasks=tasks)
+    assert result["mean"]["success"] == 1.0, result["mean"]
 
 
 @settings(max_examples=30, deadline=None)

@@ -11,9 +11,11 @@ planner, the map.
   followed by pure pursuit (Coulter 1992). The path is the task's reference path
   (`NavTask.path`, computed in `tasks.barn` by an exact shortest-path search over the
   8-connected C-space grid, so it is the path A* with an admissible heuristic returns), from
-  the start through the path's cell centres to the goal. Pure pursuit steers along the arc
-  to the first path point at least `lookahead` metres away after the point nearest the
-  robot; it turns on the spot when that point is behind.
+  the start through the path's cell centres to the goal; the two legs outside the field (start
+  to the first cell, last cell to the goal) are straight segments resampled into points as
+  close as the cells, so the pursuit target is never further than needed on them either. Pure
+  pursuit steers along the arc to the first path point at least `lookahead` metres away after
+  the point nearest the robot; it turns on the spot when that point is behind.
 
 Neither library we use (MJX, brax) has these; they are a few lines of geometry.
 """
@@ -27,6 +29,9 @@ import jax.numpy as jnp
 from gacl_jax.tasks import barn
 
 CONTROLLERS = ("straight_line", "path_follower")
+# points on each leg outside the field: its longest, last cell to goal, is 22 cells long at
+# BARN's start and goal (barn.START_POSE, GOAL_XY), so this spaces them about a cell apart
+LEG_POINTS = 24
 
 
 def _to_action(env, v: jax.Array, omega: jax.Array) -> jax.Array:
@@ -68,12 +73,21 @@ def make_straight_line(env, speed: float = 1.0, gain: float = 2.0) -> Callable:
     return act
 
 
-def path_points(task: barn.NavTask) -> jax.Array:
-    """The planned path of one task as points [MAX_PATH + 2, 2] (metres): start, the reference
-    path's cell centres, goal; unused path slots repeat the goal."""
+def path_points(task: barn.NavTask, leg_points: int = LEG_POINTS) -> jax.Array:
+    """The planned path of one task as points [MAX_PATH + 2 * leg_points + 2, 2] (metres), in
+    order: the start, `leg_points` points evenly spaced on the segment from the start to the
+    reference path's first cell centre, the cell centres (unused path slots repeat the last
+    one), `leg_points` points evenly spaced on the segment from the last cell centre to the
+    goal, the goal. A task without a path (path_length 0) gives the segment from start to goal."""
     used = jnp.arange(barn.MAX_PATH) < task.path_length
-    centres = jnp.where(used[:, None], barn.cell_centre(task.path), task.goal)
-    return jnp.concatenate([task.start[None, :2], centres, task.goal[None]], 0)
+    cells = barn.cell_centre(task.path)
+    start, goal = task.start[:2], task.goal
+    first = jnp.where(task.path_length > 0, cells[0], goal)
+    last = jnp.where(task.path_length > 0, cells[jnp.maximum(task.path_length - 1, 0)], goal)
+    centres = jnp.where(used[:, None], cells, last)
+    t = (jnp.arange(1, leg_points + 1, dtype=jnp.float32) / (leg_points + 1))[:, None]
+    return jnp.concatenate([start[None], start + t * (first - start), centres, last + t * (goal - last),
+                            goal[None]], 0)
 
 
 def make_path_follower(env, speed: float = 1.0, lookahead: float = 0.45) -> Callable:
