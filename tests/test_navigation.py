@@ -367,7 +367,7 @@ def test_step_keeps_the_state_types(nav):
     assert jax.tree.structure(after) == jax.tree.structure(state)
     assert jax.tree.leaves(after) == jax.tree.leaves(state)
     assert state.obs.shape == (env.observation_size,)
-    with pytest.raises(ValueError, match=r"action: expected shape \(2,\)"):
+    with pytest.raises(ValueError, match=r"step: action must have shape \(2,\) per env"):
         jax.eval_shape(env.step, state, jax.ShapeDtypeStruct((3,), jnp.float32))
 
 
@@ -384,7 +384,7 @@ def test_return_range_bounds(nav, barn_real):
 
 
 @pytest.mark.parametrize("change, message", [
-    (lambda t: t.replace(grid=t.grid[:29]), "grids: expected shape"),
+    (lambda t: t.replace(grid=t.grid[:29]), r"task.grid: expected shape \(30, 30\), got \(29, 30\)"),
     (lambda t: t.replace(grid=t.grid.astype(jnp.float32)), "dtype must be integer or bool"),
     (lambda t: t.replace(grid=t.grid.astype(jnp.float32).at[0, 0].set(jnp.nan)), "NaN"),
     (lambda t: t.replace(grid=t.grid.at[3, 3].set(2)), "values must be 0"),
