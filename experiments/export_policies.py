@@ -11,7 +11,10 @@ from __future__ import annotations
 import argparse
 import sys
 
+from gacl_jax import cli
 
+
+@cli.entry_point
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("run", help="a finished run folder")
@@ -20,10 +23,7 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     from gacl_jax import experiment
 
-    try:
-        dest = experiment.export_policy(args.run, args.dest, args.seeds)
-    except (FileNotFoundError, ValueError) as e:  # the library's errors (ConfigError and RunFolderError among them)
-        raise SystemExit(f"error: {e}")
+    dest = experiment.export_policy(args.run, args.dest, args.seeds)
     print(f"kept seeds {args.seeds} of {args.run} in {dest}")
     return 0
 

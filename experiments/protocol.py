@@ -42,6 +42,8 @@ import sys
 import jax
 import numpy as np
 
+from gacl_jax import cli
+
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 DEFAULT_MAPS = ROOT.parent / "shared" / "data" / "barn" / "barn_train.npz"
 DEFAULT_RESULTS = ROOT / "benchmarks" / "data" / "protocol"
@@ -238,6 +240,7 @@ def plan(args) -> int:
     return 0
 
 
+@cli.entry_point
 def main(argv=None) -> int:
     from gacl_jax.config import METHODS
 
@@ -249,19 +252,16 @@ def main(argv=None) -> int:
     r.add_argument("--reference", default=None, help="nav: barn250 (default) or barn50; quadruped: generated250")
     r.add_argument("--method", choices=METHODS, required=True)
     r.add_argument("--budget", choices=("student", "total"), default="student")
-    r.add_argument("--seeds", type=int, default=None, help="default: 5 (nav), 3 (quadruped)")
+    r.add_argument("--seeds", type=cli.positive_int, default=None, help="default: 5 (nav), 3 (quadruped)")
     r.add_argument("--time-limit", type=float, default=None, metavar="MINUTES")
     r.add_argument("--maps", default=str(DEFAULT_MAPS), help="the real BARN maps (.npz)")
-    r.add_argument("--test-tasks", type=int, default=NUM_TEST, help="tasks per test set")
+    r.add_argument("--test-tasks", type=cli.positive_int, default=NUM_TEST, help="tasks per test set")
     r.add_argument("--smoke", action="store_true", help="the tiny preset and 2 seeds: checks the pipeline, no result")
     sub.add_parser("tables", help="write tables.md from the evaluated runs")
     sub.add_parser("plan", help="list every run, done or to do")
     args = p.parse_args(argv)
     if args.command == "run":
         args.reference = args.reference or REFERENCES[args.env][0]
-        for flag, value in (("--seeds", args.seeds), ("--test-tasks", args.test_tasks)):
-            if value is not None and value < 1:
-                raise SystemExit(f"error: {flag} must be >= 1, got {value}")
         return run(args)
     return tables(args) if args.command == "tables" else plan(args)
 

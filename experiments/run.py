@@ -19,6 +19,8 @@ import time
 
 import jax
 
+from gacl_jax import cli
+
 
 def parse_args(argv=None):
     from gacl_jax.config import ENVS, METHODS, PRESETS
@@ -28,15 +30,17 @@ def parse_args(argv=None):
     # --resume can tell that one was given
     p.add_argument("--env", choices=ENVS, default=None, help="default: nav")
     p.add_argument("--method", choices=METHODS, default=None, help="default: the preset's (gacl)")
-    p.add_argument("--preset", choices=PRESETS, default=None, help="default: quick")
-    p.add_argument("--seeds", type=int, default=None, help="seeds trained together through vmap (default 1)")
+    p.add_argument("--preset", choices=PRESETS, default=None,
+                   help="sizes; default by the backend: quick on a CPU (shows the pipeline learning), "
+                        "session on a GPU or TPU (a size that trains a robot)")
+    p.add_argument("--seeds", type=cli.positive_int, default=None, help="seeds trained together through vmap (default 1)")
     p.add_argument("--seed", type=int, default=None, help="default 0")
     p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
                    help="override a config field, dotted (repeatable): --set vae.latent_dim=16")
     p.add_argument("--sweep", default=None, metavar="FIELD=V1,V2,...",
                    help="train every value of one hyperparameter (x --seeds) in one vmapped program: "
                         "curriculum.epsilon or a student PPO coefficient (learning_rate, ent_coef, ...)")
-    p.add_argument("--devices", type=int, default=None, metavar="N",
+    p.add_argument("--devices", type=cli.positive_int, default=None, metavar="N",
                    help="split the envs over the first N devices (config num_devices; default: the plain "
                         "one-device program); with --distributed: default every device of every process")
     p.add_argument("--distributed", action="store_true",
@@ -45,14 +49,15 @@ def parse_args(argv=None):
                         "JAX_NUM_PROCESSES and JAX_PROCESS_ID set")
     p.add_argument("--reference", default=None, help=".npz of the user's reference tasks (BARN format)")
     p.add_argument("--out", default=None, help="run folder (default runs/<env>-<method>-<time>)")
-    p.add_argument("--chunk", type=int, default=None, help="outer steps per compiled call (default: ~20 per run)")
-    p.add_argument("--checkpoint-every", type=int, default=None, help="chunks between checkpoints (default 5)")
+    p.add_argument("--chunk", type=cli.positive_int, default=None,
+                   help="outer steps per compiled call (default: ~20 per run)")
+    p.add_argument("--checkpoint-every", type=cli.positive_int, default=None, help="chunks between checkpoints (default 5)")
     p.add_argument("--resume", default=None, metavar="DIR",
                    help="continue the run in DIR as its config.json describes (the flags of a new run are refused)")
     p.add_argument("--time-limit", type=float, default=None, metavar="MINUTES",
                    help="checkpoint and stop after the chunk that ends past this wall time (--resume continues)")
     p.add_argument("--no-eval", action="store_true", help="skip the held-out evaluation at the end")
-    p.add_argument("--eval-tasks", type=int, default=100, help="held-out tasks of the final evaluation")
+    p.add_argument("--eval-tasks", type=cli.positive_int, default=100, help="held-out tasks of the final evaluation")
     args = p.parse_args(argv)
     if args.resume is not None:
         given = [f"--{name.replace('_', '-')}" for name in NEW_RUN_FLAGS if getattr(args, name) not in (None, [])]
@@ -65,29 +70,21 @@ def parse_args(argv=None):
     return args
 
 
-NEW_RUN_DEFAULTS = {"env": "nav", "preset": "quick", "seeds": 1, "seed": 0, "checkpoint_every": 5}
+NEW_RUN_DEFAULTS = {"env": "nav", "seeds": 1, "seed": 0, "checkpoint_every": 5}  # the preset's: by the backend
 NEW_RUN_FLAGS = ("env", "method", "preset", "seeds", "seed", "set", "sweep", "devices", "reference", "out", "chunk",
                  "checkpoint_every")
 
 
+@cli.entry_point
 def main(argv=None) -> int:
     args = parse_args(argv)
     if args.distributed:  # before anything asks jax for its devices
         initialize_distributed()
-    import gacl_jax as gj
-    from gacl_jax import checkpoint, experiment
-
-    try:
-        return train_and_evaluate(args)
-    except gj.ConfigError as e:
-        raise SystemExit(f"config error: {e}") from None
-    except (gj.TaskError, experiment.RunFolderError, experiment.RunInUseError,
-            experiment.NonFiniteError, checkpoint.CheckpointError, FileExistsError, FileNotFoundError) as e:
-        raise SystemExit(f"error: {e}") from None
+    return train_and_evaluate(args)
 
 
 def train_and_evaluate(args) -> int:
-    """main's work; the library's errors propagate (main turns each into one line)."""
+    """main's work; the library's errors propagate (cli.entry_point turns each into one line)."""
     import gacl_jax as gj
     from gacl_jax import checkpoint, experiment
     from gacl_jax.config import parse_overrides
@@ -99,6 +96,10 @@ def train_and_evaluate(args) -> int:
         result = experiment.resume(out, time_limit=_seconds(args.time_limit))
         cfg, args.seed = gj.Config.from_dict(record["config"]), record["seed"]
     else:
+        if args.preset is None:
+            args.preset = default_preset(jax.default_backend())
+            print(f"preset {args.preset}: chosen for the {jax.default_backend()} backend (quick on a CPU, session "
+                  "on a GPU or TPU); --preset overrides it", flush=True)
         overrides = parse_overrides(args.set)
         if args.method:
             overrides["method"] = args.method
@@ -128,15 +129,23 @@ def train_and_evaluate(args) -> int:
         record = {k: v for k, v in report.items() if k != "per_seed"}
         record["per_seed"] = {k: v.tolist() for k, v in report["per_seed"].items()}
         sweep = result["sweep"]
+        seeds = f"{args.seeds} seeds, mean ± std over seeds" if args.seeds > 1 else "1 seed"
+        title = f"held-out evaluation ({report['num_tasks']} tasks, {seeds})"
         if sweep is None:
-            print("held-out evaluation (%d tasks): " % report["num_tasks"] + _means(report))
+            print(f"{title}:\n{gj.evaluate.format_report(report, cfg.env, args.seeds)}")
         else:
             record["per_value"] = per_value_reports(report, sweep)
             for value, r in record["per_value"].items():
-                print(f"held-out evaluation ({report['num_tasks']} tasks), {sweep['field']}={value}: " + _means(r))
+                print(f"{title}, {sweep['field']}={value}:\n{gj.evaluate.format_report(r, cfg.env, args.seeds)}")
         checkpoint.write_atomic(out / "evaluation.json", json.dumps(record, indent=2).encode())
     print(f"results in {out}")
     return 0
+
+
+def default_preset(backend: str) -> str:
+    """The preset a run without --preset gets on `backend` (jax.default_backend()): quick on a CPU,
+    where session would take hours, and session on an accelerator, where quick learns little."""
+    return "quick" if backend == "cpu" else "session"
 
 
 def initialize_distributed() -> None:
@@ -174,10 +183,6 @@ def per_value_reports(report, sweep):
         r = ev.report({k: v[i * seeds:(i + 1) * seeds] for k, v in report["per_seed"].items()}, report["num_tasks"])
         out[repr(x)] = {k: r[k] for k in r if k != "per_seed"}
     return out
-
-
-def _means(report):
-    return ", ".join(f"{k} {report['mean'][k]:.3f}±{report['std'][k]:.3f}" for k in sorted(report["mean"]))
 
 
 def _seconds(minutes):

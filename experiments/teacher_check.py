@@ -37,6 +37,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from gacl_jax import cli
+
 TAU, GAP = 0.1, 0.3  # students' softness, antagonist's lead in competence
 ZONE = 0.1  # half-width of the "high-regret zone" in difficulty
 NUM_REFERENCE = 250
@@ -155,20 +157,16 @@ def plot(path: pathlib.Path, curves: dict) -> None:
     plt.close(fig)
 
 
+@cli.entry_point
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--horizons", type=int, nargs="+", default=[1, 2, 4, 8, 16], help="H_T values")
-    p.add_argument("--steps", type=int, default=5000, help="outer steps (the paper's 5000)")
-    p.add_argument("--slots", type=int, default=128, help="task slots (the paper's 128 envs)")
+    p.add_argument("--horizons", type=cli.positive_int, nargs="+", default=[1, 2, 4, 8, 16], help="H_T values")
+    p.add_argument("--steps", type=cli.positive_int, default=5000, help="outer steps (the paper's 5000)")
+    p.add_argument("--slots", type=cli.positive_int, default=128, help="task slots (the paper's 128 envs)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--legacy", action="store_true", help="also run the old defaults at H_T = 16")
     p.add_argument("--out", default=None, help="folder for teacher_check.json and teacher_check.png")
     args = p.parse_args(argv)
-    for flag, value in (("--steps", args.steps), ("--slots", args.slots)):
-        if value < 1:
-            raise SystemExit(f"{flag} must be >= 1, got {value}")
-    if any(h < 1 for h in args.horizons):
-        raise SystemExit(f"--horizons must be >= 1, got {args.horizons}")
     settings = [(f"H_T={h}", teacher_config(h, num_slots=args.slots)) for h in args.horizons]
     if args.legacy:
         settings.append(("legacy H_T=16", teacher_config(16, legacy=True, num_slots=args.slots)))

@@ -20,6 +20,8 @@ import sys
 
 import numpy as np
 
+from gacl_jax import cli
+
 QUANTITIES = ("teacher/policy_entropy", "teacher/policy_mean_norm", "teacher/explained_variance",
               "difficulty_teacher", "difficulty_grounded", "student_return_norm", "regret")
 
@@ -76,6 +78,7 @@ def figure(m: dict, path: pathlib.Path, title: str) -> None:
     plt.close(fig)
 
 
+@cli.entry_point
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("run", help="a run folder of a method with a teacher (gacl and its ablations, clutr)")

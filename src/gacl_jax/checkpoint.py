@@ -25,11 +25,13 @@ import jax
 import numpy as np
 import orbax.checkpoint as ocp
 
+from gacl_jax.validation import GaclError
+
 CHECKSUM_FILE = "checksums.sha256"
 SET_ASIDE_SUFFIX = ".damaged"
 
 
-class CheckpointError(RuntimeError):
+class CheckpointError(GaclError, RuntimeError):
     """A checkpoint folder is missing, corrupt, or does not match what is being restored."""
 
 

@@ -48,7 +48,7 @@ from gacl_jax import checkpoint
 from gacl_jax.config import Config
 from gacl_jax.validation import ConfigError
 from gacl_jax.train import check_hparams, make_train, sweep_field
-from gacl_jax.validation import require
+from gacl_jax.validation import GaclError, positive, require
 
 CONFIG_FILE = "config.json"
 METRICS_FILE = "metrics.csv"
@@ -63,15 +63,23 @@ RECORDED_PACKAGES = ("jaxlib", "mujoco", "mujoco-mjx", "flax", "optax", "brax", 
 PROGRESS_KEYS = ("student/return", "student/success", "difficulty", "regret")
 
 
-class NonFiniteError(RuntimeError):
+class NonFiniteError(GaclError, RuntimeError):
     """Training produced NaN or inf; the last good checkpoint stays in the run folder."""
 
 
-class RunFolderError(ValueError):
+class RunFolderError(GaclError, ValueError):
     """A run folder's files are incomplete, damaged or do not match each other."""
 
 
-class RunInUseError(RuntimeError):
+class NoRunFolderError(RunFolderError, FileNotFoundError):
+    """A folder given as a run folder is missing or holds no config.json."""
+
+
+class RunFolderExistsError(GaclError, FileExistsError):
+    """A new run's folder already holds a run or the user's own files."""
+
+
+class RunInUseError(GaclError, RuntimeError):
     """Another process holds the run folder's lock (it is training or resuming there)."""
 
 
@@ -121,13 +129,14 @@ def _git_commit() -> dict | None:
 
 
 def load_run_config(out_dir: str | pathlib.Path) -> dict:
-    """config.json of the run in `out_dir`, checked whole: FileNotFoundError without one;
+    """config.json of the run in `out_dir`, checked whole: NoRunFolderError (a FileNotFoundError)
+    without one;
     RunFolderError naming the file and the field when it is not JSON, lacks a field of
     RECORD_FIELDS or of the config (a saved config is complete: nothing falls back to a
     default), or holds a value that a new run could not have written."""
     path = pathlib.Path(out_dir) / CONFIG_FILE
     if not path.exists():
-        raise FileNotFoundError(f"{path} not found: not a gacl-jax run folder")
+        raise NoRunFolderError(f"{path} not found: not a gacl-jax run folder")
     try:
         record = json.loads(path.read_text())
     except (ValueError, UnicodeDecodeError) as e:
@@ -222,7 +231,11 @@ def run(cfg: Config, out_dir: str | pathlib.Path, seeds: int = 1, seed: int = 0,
     sweep: {'field': a SWEEPABLE field (or its last part), 'values': [v1, v2, ...]}: train every
     value with the same `seeds` seeds, values x seeds runs in one program (state and metrics:
     run r has value r // seeds and seed r % seeds).
+    seeds, chunk and checkpoint_every must be integers > 0: `ConfigError` naming the argument
+    otherwise, before anything is written or compiled.
     """
+    for name, value in (("seeds", seeds), ("chunk", chunk), ("checkpoint_every", checkpoint_every)):
+        positive(name, value, integer=True)
     out = pathlib.Path(out_dir)
     sweep = check_sweep(cfg, sweep)
     if reference is None and reference_path is not None:
@@ -246,19 +259,19 @@ def run(cfg: Config, out_dir: str | pathlib.Path, seeds: int = 1, seed: int = 0,
 
 
 def _check_new_folder(out: pathlib.Path, *allowed: str) -> None:
-    """FileExistsError unless `out` is absent or holds nothing but `allowed`: a new run never
+    """RunFolderExistsError unless `out` is absent or holds nothing but `allowed`: a new run never
     writes into a folder that holds anything (a run, or the user's own files)."""
     if not out.exists():
         return
     if not out.is_dir():
-        raise FileExistsError(f"{out} exists and is not a folder: train into a new folder")
+        raise RunFolderExistsError(f"{out} exists and is not a folder: train into a new folder")
     with contextlib.suppress(FileNotFoundError, RunFolderError):
         load_run_config(out)
-        raise FileExistsError(f"{out} already holds a run: continue it with resume / --resume {out}, "
+        raise RunFolderExistsError(f"{out} already holds a run: continue it with resume / --resume {out}, "
                               "or train into a new folder")
     others = sorted(p.name for p in out.iterdir() if p.name not in allowed)
     if others:
-        raise FileExistsError(f"{out} is not empty and not a run folder (it holds {', '.join(others[:3])}"
+        raise RunFolderExistsError(f"{out} is not empty and not a run folder (it holds {', '.join(others[:3])}"
                               f"{', ...' if len(others) > 3 else ''}): train into a new or empty folder; "
                               "nothing there was changed")
 
@@ -701,7 +714,8 @@ def load_policy(out_dir: str | pathlib.Path, seed: int = 0, deterministic: bool 
 
     A recurrent student (student.recurrent != "none"): `policy(obs, hidden) -> (action, hidden)`
     (`policy(obs, hidden, key)` when sampling), starting from `policy.zero_hidden(batch_shape)`
-    (zeros [*batch_shape, recurrent_size]); zero the hidden state again at every episode start."""
+    (zeros [*batch_shape, recurrent_size]); zero the hidden state again at every episode start.
+    An observation whose last axis is not the env's observation size raises ValueError."""
     from gacl_jax import domains
     from gacl_jax.agents import networks, ppo
 
@@ -710,10 +724,17 @@ def load_policy(out_dir: str | pathlib.Path, seed: int = 0, deterministic: bool 
     if not 0 <= seed < seeds:
         raise ValueError(f"seed must be in [0, {seeds}), got {seed}")
     agent = jax.tree.map(lambda x: x[seed], agents)
-    network = networks.make_network(cfg.student, domains.make_env(cfg).action_size)
+    env = domains.make_env(cfg)
+    network = networks.make_network(cfg.student, env.action_size)
+
+    def check(obs):
+        if jax.numpy.shape(obs)[-1:] != (env.observation_size,):
+            raise ValueError(f"policy: obs must have shape [..., {env.observation_size}] (the {cfg.env} env's "
+                             f"observation), got {list(jax.numpy.shape(obs))}")
 
     if network.is_recurrent:
         def policy(obs, hidden, key=None):
+            check(obs)
             action, _, _, hidden = ppo.act(cfg.student, network, agent, obs,
                                            jax.random.PRNGKey(0) if deterministic else key,
                                            deterministic=deterministic, hidden=hidden)
@@ -722,10 +743,12 @@ def load_policy(out_dir: str | pathlib.Path, seed: int = 0, deterministic: bool 
         policy.zero_hidden = network.zero_hidden
     elif deterministic:
         def policy(obs):
+            check(obs)
             action, _, _ = ppo.act(cfg.student, network, agent, obs, jax.random.PRNGKey(0), deterministic=True)
             return jax.numpy.clip(action, -1.0, 1.0)
     else:
         def policy(obs, key):
+            check(obs)
             action, _, _ = ppo.act(cfg.student, network, agent, obs, key)
             return jax.numpy.clip(action, -1.0, 1.0)
     return policy
