@@ -104,6 +104,29 @@ def test_load_policy_is_the_trained_student(base_run):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))  # both [seeds, ...]
 
 
+def test_a_kept_policy_is_the_students_without_their_optimiser(base_run, tmp_path, capsys):
+    """export_policy keeps the chosen seeds' students small; load_policy, load_agents and
+    experiments/evaluate.py read the kept folder as they read the run."""
+    out, result = base_run
+    kept = tmp_path / "kept"
+    scripts.load("export_policies").main([str(out), str(kept), "--seeds", "0"])
+    assert sorted(p.name for p in kept.iterdir()) == [experiment.CONFIG_FILE, experiment.POLICY_FILE]
+    cfg, agents = experiment.load_agents(kept)
+    trained = result["state"].student
+    for name in ("params", "obs_stats", "return_stats"):
+        for a, b in zip(jax.tree.leaves(getattr(agents, name)), jax.tree.leaves(getattr(trained, name))):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    obs = jax.random.normal(jax.random.PRNGKey(0), (5, domains.make_env(cfg).observation_size))
+    np.testing.assert_array_equal(gj.load_policy(kept)(obs), gj.load_policy(out)(obs))
+    assert (kept / experiment.POLICY_FILE).stat().st_size < 0.6 * sum(
+        np.asarray(x).nbytes for x in jax.tree.leaves(trained))  # no optimiser moments
+    capsys.readouterr()
+    scripts.load("evaluate").main([str(kept), "--tasks", "2"])
+    assert f"{kept}: success" in capsys.readouterr().out
+    with pytest.raises(SystemExit, match="seeds: must be distinct seed indices in"):
+        scripts.load("export_policies").main([str(out), str(tmp_path / "bad"), "--seeds", "3"])
+
+
 def test_the_final_table_puts_the_paper_metrics_first_and_no_spread_for_one_seed():
     per_seed = {m: np.array([0.5]) for m in ("return", "overflow", "speed", "success", "timeout", "collision",
                                              "progress", "steps_success", "finished", "nan_actions", "length")}

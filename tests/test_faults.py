@@ -378,7 +378,7 @@ def data_file(step_folder):
                key=lambda f: f.stat().st_size)
 
 
-def test_a_policy_behind_its_checkpoints_is_refused_and_a_resume_catches_it_up(tiny_run, tmp_path):
+def test_a_policy_behind_its_checkpoints_is_refused_and_a_resume_catches_it_up(tiny_run, tmp_path, capsys):
     """As a kill between saving checkpoints/4 and policy/4 leaves the folder: load_policy and
     evaluate.py refuse the stale policy naming both steps; a resume of the finished run saves
     policy/4 from checkpoint 4 (the student of the uninterrupted run) and trains nothing."""
@@ -387,8 +387,9 @@ def test_a_policy_behind_its_checkpoints_is_refused_and_a_resume_catches_it_up(t
     message = "policy/ holds step 3 but checkpoints/ step 4"
     with pytest.raises(experiment.RunFolderError, match=message):
         gj.load_policy(out)
-    with pytest.raises(SystemExit, match=message):
+    with pytest.raises(SystemExit, match="no run to evaluate"):  # evaluate.py skips it, naming why
         scripts.load("evaluate").main([str(out), "--tasks", "2"])
+    assert f"warning: skipping {out}: {out}: {message}" in capsys.readouterr().err
     before = (out / experiment.METRICS_FILE).read_bytes()
     assert experiment.resume(out, progress=False, tensorboard=False)["steps"] == 4
     assert checkpoint.steps(out / experiment.POLICY_DIR)[-1] == 4
@@ -467,7 +468,7 @@ def test_a_failed_save_stops_the_cli_with_one_line(tiny_run, tmp_path, capfd, ca
         scripts.load("run").main(["--resume", str(out), "--no-eval"])
     printed = capfd.readouterr()
     message = str(info.value)
-    assert "\n" not in message and message.startswith("error: saving checkpoint step 4 in ")
+    assert "\n" not in message and message.startswith("run.py: CheckpointError: saving checkpoint step 4 in ")
     assert "Read-only file system" in message and "checkpoints saved there before it are intact" in message
     assert "Traceback" not in printed.err + printed.out
     assert [r.getMessage() for r in caplog.records if r.levelno >= logging.WARNING] == []

@@ -9,6 +9,7 @@ import pytest
 from hypothesis import given, settings, strategies as st
 
 import gacl_jax as gj
+import scripts
 from gacl_jax import ConfigError
 from gacl_jax.agents import ppo
 from gacl_jax.agents.ppo import PPOConfig
@@ -407,3 +408,20 @@ def test_gacl_teacher_follows_a_non_stationary_student_better_than_clutr():
     assert all(g > c for g, c in zip(late["gacl"], late["clutr"])), late
     assert all(c < clutr_best + 0.1 for c in late["clutr"]), late  # noise-fed: no better than a fixed task
     assert np.mean(late["gacl"]) > 0.5 * clutr_best, (late, clutr_best)
+
+
+# ---- the teacher learns at the paper's settings (experiments/teacher_check.py) ---------------
+# Synthetic students of hidden competence per slot, whose best task (and best achievable regret)
+# depends on the student: the paper's teacher (lr 1e-4, 10 epochs, gamma 0.99, (256, 256) MLP),
+# the library's H_T, 128 slots, grounding with epsilon 0.25.
+
+
+def test_paper_teacher_critic_fits_and_policy_finds_the_high_regret_zone():
+    check = scripts.load("teacher_check")
+    cfg = check.teacher_config(gj.Config().curriculum.teacher_horizon)
+    assert (cfg.teacher.learning_rate, cfg.teacher.update_epochs, cfg.teacher.gamma) == (1e-4, 10, 0.99)
+    s = check.summarise(jax.jit(check.make_run(cfg, 2000))(jax.random.key(0)))
+    assert s["explained_variance_last"] >= 0.5, s
+    assert s["in_zone_last"] >= s["in_zone_first"] + 0.2, s  # the policy moved to each student's zone
+    assert s["efficiency_last"] >= s["efficiency_first"] + 0.1, s
+    assert s["entropy_last"] < s["entropy_first"] - 0.5, s

@@ -237,7 +237,6 @@ def _from_dict(cls, d: dict[str, Any], prefix: str):
 
 def _tiny(env: str) -> Config:
     return Config(env=env, num_envs=4, rollout_steps=16, num_outer_steps=2,
-                  curriculum=CurriculumConfig(teacher_horizon=2),
                   vae=VAEConfig(steps=20, batch_size=8, widths=(8, 16), hidden=32, kl_warmup_steps=5, log_every=10,
                                 extra_tasks=64),
                   student=PPOConfig(learning_rate=3e-4, update_epochs=2, hidden_sizes=(32, 32)),
@@ -249,7 +248,6 @@ def _quick(env: str) -> Config:
     # maps within minutes of a laptop CPU (README); a quadruped outer step costs an order of magnitude
     # more there, so it keeps 40
     return Config(env=env, num_envs=16, rollout_steps=32, num_outer_steps=200 if env == "nav" else 40,
-                  curriculum=CurriculumConfig(teacher_horizon=4),
                   vae=VAEConfig(steps=1500, widths=(16, 32, 64), hidden=256, kl_warmup_steps=300, log_every=500,
                                 extra_tasks=5000),
                   student=PPOConfig(learning_rate=3e-4, update_epochs=5, hidden_sizes=(128, 128)))

@@ -37,7 +37,10 @@ class CurriculumConfig:
         grounding argument) while three quarters still follow the teacher, so the teacher
         keeps most of its samples and the curriculum most of its pull.
     history: k, how many past (latent, return) pairs the teacher sees.
-    teacher_horizon: H_T, teacher steps per PPO update (1 = Algorithm 1 read literally).
+    teacher_horizon: H_T, teacher steps per PPO update (1 = Algorithm 1 read literally). 2 by
+        default: at the paper's teacher settings and 5000 outer steps the teacher learned best
+        with it against synthetic students (experiments/teacher_check.py; figures in
+        benchmarks/RESULTS.md): smaller H_T updates more often on fewer samples, larger fewer times.
     regret: the estimator's name (regret.ESTIMATORS).
     latent_bound: the teacher's latent is clipped to the box [-latent_bound, latent_bound]^L
         around the VAE prior N(0, I) (per coordinate: 3 prior standard deviations hold 99.7%
@@ -62,7 +65,7 @@ class CurriculumConfig:
 
     epsilon: float = 0.25
     history: int = 1
-    teacher_horizon: int = 16
+    teacher_horizon: int = 2
     regret: str = "flexible"
     latent_bound: float = 3.0
     teacher_network: str = "mlp"
