@@ -1,11 +1,14 @@
 """The experimental protocol's fidelity: what each method's task VAE sees, and that the target
 task generators (dr, the held-out tasks) follow the config."""
+import json
+
 import jax
 import numpy as np
 import pytest
 from hypothesis import given, settings, strategies as st
 
 import gacl_jax as gj
+import scripts
 from gacl_jax import domains
 from gacl_jax.evaluate import held_out_tasks
 from gacl_jax.tasks import barn, terrain, vae
@@ -95,3 +98,35 @@ def test_quadruped_target_tasks_follow_cfg_terrain():
     b = held_out_tasks(changed, 4, level=1.0)
     assert not np.array_equal(np.asarray(a.floor), np.asarray(b.floor))
     assert float(np.max(np.asarray(b.ceiling - b.floor))) <= changed.terrain.free_gap + 1e-6
+
+
+def test_protocol_budgets_are_equal_student_or_equal_total_steps():
+    protocol = scripts.load("protocol")
+    for env in ("nav", "quadruped"):
+        n = protocol.SIZES[env]["num_outer_steps"]
+        for method in ("gacl", "clutr", "gacl_no_task", "gacl_plr"):
+            assert protocol.outer_steps(env, method, "student") == protocol.outer_steps(env, method, "total") == n
+        for method in ("base", "manual", "plr", "accel"):  # no antagonist: twice the steps for equal total
+            assert protocol.outer_steps(env, method, "student") == n
+            assert protocol.outer_steps(env, method, "total") == 2 * n
+        cfg = protocol.config(env, "gacl", "student")
+        size = protocol.SIZES[env]
+        assert (cfg.num_envs, cfg.rollout_steps, cfg.num_outer_steps) == (size["num_envs"], size["rollout_steps"], n)
+        assert cfg.num_envs * cfg.rollout_steps * n >= (25e6 if env == "nav" else 50e6)
+        assert vae.training_data(cfg) == "reference"  # the VAE knows T_real only
+
+
+@pytest.mark.slow
+def test_protocol_smoke_run_evaluates_keeps_and_tabulates(tmp_path, barn_npz):
+    """The whole protocol at the tiny preset: a limited T_real of 50 real maps, the three nav test
+    sets, the kept students and the tables (about 5 minutes on two cores)."""
+    protocol = scripts.load("protocol")
+    common = ["--results", str(tmp_path), "run", "--env", "nav", "--reference", "barn50", "--smoke",
+              "--maps", str(barn_npz), "--test-tasks", "4"]
+    protocol.main(common + ["--method", "base"])
+    folder = protocol.run_folder(tmp_path, "nav", "barn50", "student", "base")
+    record = json.loads((folder / "evaluation.json").read_text())
+    assert set(record["tasks"]) == {"generated", "hard", "real_rest"} and record["tasks"]["real_rest"] == 200
+    assert gj.load_policy(folder / protocol.KEPT_DIR, seed=1) is not None
+    protocol.main(["--results", str(tmp_path), "tables"])
+    assert "| base | " in (tmp_path / "tables.md").read_text()
