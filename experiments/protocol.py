@@ -206,16 +206,18 @@ def tables(args) -> int:
                         last = m["step"] == m["step"].max()
                         steps = f"{m['env_steps_student'][last].mean() / 1e6:.1f} M / {m['env_steps_total'][last].mean() / 1e6:.1f} M"
                         label = method + (" (equal total steps)" if budget == "total" else "")
-                        rows.append((label, steps, record["reports"]))
+                        seeds = len(next(iter(record["reports"].values()))["per_seed"]["success"])
+                        rows.append((label, seeds, steps, record["reports"]))
                 if not rows:
                     continue
                 found += len(rows)
-                names = list(rows[0][2])
+                names = list(rows[0][3])
                 lines += [f"## {env}, T_real = {reference}: {title}", "",
-                          "| method | student / total env steps | " + " | ".join(f"success, {n}" for n in names) + " |",
-                          "| --- | --- |" + " --- |" * len(names)]
-                lines += [f"| {label} | {steps} | " + " | ".join(_cell(r[n]) if n in r else "" for n in names) + " |"
-                          for label, steps, r in rows]
+                          "| method | seeds | student / total env steps | "
+                          + " | ".join(f"success, {n}" for n in names) + " |",
+                          "| --- | --- | --- |" + " --- |" * len(names)]
+                lines += [f"| {label} | {seeds} | {steps} | " + " | ".join(_cell(r[n]) if n in r else "" for n in names)
+                          + " |" for label, seeds, steps, r in rows]
                 lines.append("")
     if not found:
         raise SystemExit(f"error: no evaluated run under {results} (run `protocol.py run` first)")

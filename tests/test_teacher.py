@@ -416,12 +416,13 @@ def test_gacl_teacher_follows_a_non_stationary_student_better_than_clutr():
 # the library's H_T, 128 slots, grounding with epsilon 0.25.
 
 
+@pytest.mark.slow  # about 2 minutes on two cores
 def test_paper_teacher_critic_fits_and_policy_finds_the_high_regret_zone():
     check = scripts.load("teacher_check")
     cfg = check.teacher_config(gj.Config().curriculum.teacher_horizon)
     assert (cfg.teacher.learning_rate, cfg.teacher.update_epochs, cfg.teacher.gamma) == (1e-4, 10, 0.99)
-    s = check.summarise(jax.jit(check.make_run(cfg, 2000))(jax.random.key(0)))
+    s = check.summarise(jax.jit(check.make_run(cfg, 3000))(jax.random.key(0)))
     assert s["explained_variance_last"] >= 0.5, s
-    assert s["in_zone_last"] >= s["in_zone_first"] + 0.2, s  # the policy moved to each student's zone
-    assert s["efficiency_last"] >= s["efficiency_first"] + 0.1, s
-    assert s["entropy_last"] < s["entropy_first"] - 0.5, s
+    assert s["in_zone_last"] >= s["in_zone_first"] + 0.25, s  # the policy moved to each student's zone
+    assert s["efficiency_last"] >= s["efficiency_first"] + 0.15, s
+    assert s["entropy_last"] < s["entropy_first"] - 1.0, s
