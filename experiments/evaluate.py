@@ -4,6 +4,7 @@ same held-out tasks, with the paper's metrics per seed and over seeds.
     python experiments/evaluate.py runs/nav-gacl-1 runs/nav-base-1 --tasks 1000 --controllers
     python experiments/evaluate.py runs/ --maps ../shared/data/barn/barn_train.npz --json eval.json
     python experiments/evaluate.py runs/quad-base-1 --tasks 200 --level 0 --level 0.5 --level 1
+    python experiments/evaluate.py runs/ --tasks 1000 --html eval.html
 
 Each positional argument is a run folder (it holds config.json) or a folder of run folders. The
 tasks: `--tasks N` held-out tasks of the deployment generator (reserved seed, disjoint from
@@ -12,7 +13,7 @@ quadruped, `--level L` (repeatable) evaluates on N generated corridors all at te
 level L in [0, 1] (0 = flat and open, 0.5 = the middle, 1 = the hardest), one table per level,
 instead of levels drawn from U(0, 1). Prints a markdown table per metric set: mean +- std over
 seeds, the 95 % bootstrap interval of the mean and the interquartile mean; `--json` writes every
-number, `--csv` one row per run and seed.
+number, `--csv` one row per run and seed, `--html` the tables as one page (gacl_jax.report).
 """
 from __future__ import annotations
 
@@ -25,6 +26,7 @@ import sys
 import jax
 
 from gacl_jax import cli
+from gacl_jax.report import Table, write_html
 
 NAV_METRICS = ("success", "progress", "steps_success", "return", "speed", "collision", "timeout")
 QUADRUPED_METRICS = ("success", "distance", "footstep_efficiency", "return")
@@ -48,9 +50,9 @@ def run_folders(paths: list[str]) -> list[pathlib.Path]:
     return found
 
 
-def table(rows: dict[str, dict], metrics: tuple[str, ...]) -> str:
-    """Markdown: one row per evaluated policy, `mean ± std [ci95] iqm` per metric."""
-    lines = ["| policy | seeds | " + " | ".join(metrics) + " |", "| --- | --- |" + " --- |" * len(metrics)]
+def table(caption: str, rows: dict[str, dict], metrics: tuple[str, ...]) -> Table:
+    """One row per evaluated policy, `mean ± std [ci95] iqm` per metric ("-" where it has none)."""
+    body = []
     for name, r in rows.items():
         seeds = len(next(iter(r["per_seed"].values())))
         cells = []
@@ -60,8 +62,8 @@ def table(rows: dict[str, dict], metrics: tuple[str, ...]) -> str:
                 continue
             lo, hi = r["ci95"][m]
             cells.append(f"{r['mean'][m]:.3f} ± {r['std'][m]:.3f} [{lo:.3f}, {hi:.3f}] iqm {r['iqm'][m]:.3f}")
-        lines.append(f"| {name} | {seeds} | " + " | ".join(cells) + " |")
-    return "\n".join(lines)
+        body.append([name, str(seeds), *cells])
+    return Table(caption, ["policy", "seeds", *metrics], body)
 
 
 @cli.entry_point
@@ -78,8 +80,9 @@ def main(argv=None) -> int:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", default=None)
     p.add_argument("--csv", default=None)
+    p.add_argument("--html", default=None, help="write the tables as one self-contained HTML page")
     args = p.parse_args(argv)
-    for flag, path in (("--json", args.json), ("--csv", args.csv)):
+    for flag, path in (("--json", args.json), ("--csv", args.csv), ("--html", args.html)):
         if path is not None and not pathlib.Path(path).absolute().parent.is_dir():
             p.error(f"{flag} {path}: the folder {pathlib.Path(path).absolute().parent} does not exist")
 
@@ -134,8 +137,11 @@ def main(argv=None) -> int:
         blocks.append((source, num_tasks, block))
         results.update(block)
 
-    for source, num_tasks, block in blocks:
-        print(f"\n{num_tasks} tasks ({source})\n" + table(block, metrics))
+    tables = [table(f"{num_tasks} tasks ({source})", block, metrics) for source, num_tasks, block in blocks]
+    for t in tables:
+        print(f"\n{t.caption}\n" + t.markdown())
+    if args.html:
+        write_html(args.html, f"Evaluation: {env_name}", [("Results", tables)])
     if args.json:
         pathlib.Path(args.json).write_text(json.dumps(
             {"env": env_name, "tasks": [source for source, _, _ in blocks], "num_tasks": [n for _, n, _ in blocks],

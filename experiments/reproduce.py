@@ -12,10 +12,13 @@ Writes into --out:
                          curricula (PAIRED, PLR, ACCEL, gacl_plr) in a third table
   results.csv            every number of the tables, one row per (env, method)
   difficulty.png         task difficulty over training, one panel per env, one curve per method
+  learning.png           the student's return on its training tasks over training (episodes that
+                         ended), the same way
   snapshots_<env>.png    tasks GACL wrote at 25, 50, 75 and 100 % of training (the first method
                          given where gacl is not among --methods)
   rollout_<env>.gif      that method's student on the first held-out task, rendered with MuJoCo
                          (offscreen: MUJOCO_GL=egl on a GPU, osmesa with libosmesa6 on a CPU)
+  report.html            all of the above in one page that opens offline (gacl_jax.report)
 The same command again after a stop reuses each finished run (same config, seeds and number of
 evaluation tasks) and trains the rest.
 """
@@ -32,10 +35,12 @@ import jax
 import numpy as np
 
 from gacl_jax import cli
+from gacl_jax.report import Image, Table, write_html
 
 MAIN = ("base", "manual", "clutr", "dr", "gacl")
 ABLATIONS = ("gacl", "gacl_no_grounding", "gacl_no_task", "gacl_no_performance")
 OTHERS = ("paired", "plr", "accel", "gacl_plr")
+TABLES = (("Main results", MAIN), ("Ablations", ABLATIONS), ("Other curricula", OTHERS))
 LABELS = {"gacl": "GACL", "base": "Base RL", "manual": "Manual curriculum", "clutr": "CLUTR",
           "dr": "DR (oracle: the deployment generator)", "gacl_no_grounding": "GACL w/o grounding",
           "gacl_no_task": "GACL w/o task tracking", "gacl_no_performance": "GACL w/o performance monitoring",
@@ -43,6 +48,9 @@ LABELS = {"gacl": "GACL", "base": "Base RL", "manual": "Manual curriculum", "clu
 METRICS = {"nav": ("success", "progress", "steps_success", "return", "speed"),
            "quadruped": ("success", "distance", "footstep_efficiency", "return")}
 SNAPSHOT_FRACTIONS = (0.25, 0.5, 0.75, 1.0)
+# figure: (metrics.csv column, the column counting the rows' episodes or None, y label)
+CURVES = {"difficulty.png": ("difficulty", None, "task difficulty (D_nav / D_loc)"),
+          "learning.png": ("student/return", "student/episodes", "student return (training tasks)")}
 EVALUATION_FILE = "evaluation.json"
 
 
@@ -137,34 +145,46 @@ def final_steps(metrics: dict) -> tuple[float, float]:
     return float(metrics["env_steps_student"][last].mean()), float(metrics["env_steps_total"][last].mean())
 
 
-def table(env: str, methods: tuple[str, ...], runs: dict) -> list[str]:
-    """Markdown rows of one table: method, student steps, total steps, mean ± std per metric."""
+def table(env: str, caption: str, methods: tuple[str, ...], runs: dict) -> Table:
+    """One table: method, student steps, total steps, mean ± std per metric, for the methods of
+    `methods` that are in `runs`."""
     metrics = METRICS[env]
-    lines = ["| method | student env steps | total env steps | " + " | ".join(metrics) + " |",
-             "| --- | --- | --- |" + " --- |" * len(metrics)]
+    rows = []
     for m in methods:
         if m not in runs:
             continue
         r = runs[m]["evaluation"]
         student, total = final_steps(runs[m]["metrics"])
-        cells = [f"{r['mean'][k]:.3f} ± {r['std'][k]:.3f}" for k in metrics]
-        lines.append(f"| {LABELS[m]} | {student:.3g} | {total:.3g} | " + " | ".join(cells) + " |")
-    return lines
+        rows.append([LABELS[m], f"{student:.3g}", f"{total:.3g}",
+                     *(f"{r['mean'][k]:.3f} ± {r['std'][k]:.3f}" for k in metrics)])
+    return Table(caption, ["method", "student env steps", "total env steps", *metrics], rows)
+
+
+def tables(runs: dict[str, dict]) -> list[tuple[str, list[Table]]]:
+    """Per env, (heading, [main, ablations, other curricula]): each table that has a method in
+    the env's runs."""
+    sections = []
+    for env, env_runs in runs.items():
+        evaluation = next(iter(env_runs.values()))["evaluation"]
+        seeds, tasks = evaluation["per_seed"]["success"].shape[0], evaluation["num_tasks"]
+        sections.append((f"{env}: {tasks} held-out tasks, {seeds} seed(s), mean ± std over seeds",
+                         [table(env, title, methods, env_runs) for title, methods in TABLES
+                          if any(m in env_runs for m in methods)]))
+    return sections
 
 
 def write_tables(out: pathlib.Path, runs: dict[str, dict]) -> None:
     md, rows = ["# Results", ""], []
+    for heading, env_tables in tables(runs):
+        md += [f"## {heading}", ""]
+        for t in env_tables:
+            md += [f"### {t.caption}", "", t.markdown(), ""]
     for env, env_runs in runs.items():
-        seeds = next(iter(env_runs.values()))["evaluation"]["per_seed"]["success"].shape[0]
-        tasks = next(iter(env_runs.values()))["evaluation"]["num_tasks"]
-        md += [f"## {env}: {tasks} held-out tasks, {seeds} seed(s), mean ± std over seeds", ""]
-        for title, methods in (("Main results", MAIN), ("Ablations", ABLATIONS), ("Other curricula", OTHERS)):
-            if any(m in env_runs for m in methods):
-                md += [f"### {title}", "", *table(env, methods, env_runs), ""]
         for m, run in env_runs.items():
             student, total = final_steps(run["metrics"])
             r = run["evaluation"]
-            rows.append({"env": env, "method": m, "label": LABELS[m], "oracle": m == "dr", "seeds": seeds,
+            rows.append({"env": env, "method": m, "label": LABELS[m], "oracle": m == "dr",
+                         "seeds": r["per_seed"]["success"].shape[0],
                          "student_env_steps": student, "total_env_steps": total,
                          **{f"{k}_mean": r["mean"][k] for k in METRICS[env]},
                          **{f"{k}_std": r["std"][k] for k in METRICS[env]}})
@@ -176,20 +196,26 @@ def write_tables(out: pathlib.Path, runs: dict[str, dict]) -> None:
         writer.writerows(rows)
 
 
-def difficulty_figure(out: pathlib.Path, runs: dict[str, dict]) -> None:
+def curve_figures(out: pathlib.Path, runs: dict[str, dict]) -> None:
+    """Each figure of CURVES: one panel per env, one curve per method, its metrics.csv column
+    against student env steps: per outer step the mean over the seeds whose value is finite and,
+    for a column of episode means, whose rollout ended an episode (no point where no seed has one)."""
     from gacl_jax import viz
 
-    panels = {}
-    for env, env_runs in runs.items():
-        curves = {}
-        for m, run in env_runs.items():
-            metrics = run["metrics"]
-            steps = np.unique(metrics["step"])
-            x = np.array([metrics["env_steps_student"][metrics["step"] == s].mean() for s in steps])
-            y = np.array([np.nanmean(metrics["difficulty"][metrics["step"] == s]) for s in steps])
-            curves[LABELS[m]] = (x, y)
-        panels[env] = curves
-    viz.curves_figure(panels, "task difficulty (D_nav / D_loc)", out / "difficulty.png")
+    for name, (column, count, ylabel) in CURVES.items():
+        panels = {}
+        for env, env_runs in runs.items():
+            curves = {}
+            for m, run in env_runs.items():
+                metrics = run["metrics"]
+                steps = np.unique(metrics["step"])
+                x = np.array([metrics["env_steps_student"][metrics["step"] == s].mean() for s in steps])
+                valid = np.isfinite(metrics[column]) & (metrics[count] > 0 if count else True)
+                y = np.array([metrics[column][rows].mean() if rows.any() else np.nan
+                              for rows in (valid & (metrics["step"] == s) for s in steps)])
+                curves[LABELS[m]] = (x[np.isfinite(y)], y[np.isfinite(y)])
+            panels[env] = curves
+        viz.curves_figure(panels, ylabel, out / name)
 
 
 def snapshot_figure(out: pathlib.Path, env: str, run: dict) -> None:
@@ -218,6 +244,20 @@ def rollout_video(out: pathlib.Path, env_name: str, run: dict, max_steps: int) -
     viz.save_video(frames, out / f"rollout_{env_name}.gif", fps=max(1, round(1.0 / env.config.control_dt)))  # real time
 
 
+def write_report(out: pathlib.Path, runs: dict[str, dict], shown: dict[str, str], title: str) -> None:
+    """out/report.html: the tables, then the curves, the snapshots and the rollout videos that
+    `main` wrote into `out` (shown: {env: the method they show})."""
+    at = ", ".join(f"{int(100 * f)}" for f in SNAPSHOT_FRACTIONS)
+    snapshots = [Image(f"{env}: the tasks {LABELS[m]} trained on at {at} % of training", out / f"snapshots_{env}.png")
+                 for env, m in shown.items()]
+    videos = [Image(f"{env}: {LABELS[m]}'s student on the first held-out task", out / f"rollout_{env}.gif")
+              for env, m in shown.items()]
+    curves = [Image(f"{ylabel} over training", out / name) for name, (*_, ylabel) in CURVES.items()]
+    write_html(out / "report.html", title,
+               [*tables(runs), ("Training curves", curves), ("Tasks over training", snapshots),
+                ("Rollouts", videos)])
+
+
 @cli.entry_point
 def main(argv=None) -> int:
     args = parse_args(argv)
@@ -227,13 +267,14 @@ def main(argv=None) -> int:
     runs = {env: {m: train_and_evaluate(cfg, args, out) for m, cfg in env_cfgs.items()}
             for env, env_cfgs in cfgs.items()}
     write_tables(out, runs)
-    difficulty_figure(out, runs)
-    for env, env_runs in runs.items():
-        shown = env_runs["gacl"] if "gacl" in env_runs else next(iter(env_runs.values()))
-        snapshot_figure(out, env, shown)
-        rollout_video(out, env, shown, args.video_steps)
+    curve_figures(out, runs)
+    shown = {env: "gacl" if "gacl" in env_runs else next(iter(env_runs)) for env, env_runs in runs.items()}
+    for env, m in shown.items():
+        snapshot_figure(out, env, runs[env][m])
+        rollout_video(out, env, runs[env][m], args.video_steps)
+    write_report(out, runs, shown, f"GACL reproduction: preset {args.preset}, {args.seeds} seed(s)")
     print((out / "results.md").read_text())
-    print(f"tables, figures and videos in {out}")
+    print(f"tables, figures and videos in {out}, all in one page: {out / 'report.html'}")
     return 0
 
 

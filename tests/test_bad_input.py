@@ -841,7 +841,7 @@ def test_command_line_counts_are_checked_while_parsing(tmp_path, capsys, script,
 def test_evaluate_checks_its_output_folders_first(tmp_path, capsys):
     import scripts
 
-    for flag in ("--json", "--csv"):
+    for flag in ("--json", "--csv", "--html"):
         with pytest.raises(SystemExit) as info:
             scripts.load("evaluate").main(["--env", "nav", "--controllers", flag, str(tmp_path / "missing" / "out")])
         assert info.value.code == 2

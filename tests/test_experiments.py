@@ -169,7 +169,7 @@ def test_evaluate_cli_on_a_folder_of_runs(base_run, tmp_path, capsys):
     (unfinished / experiment.CONFIG_FILE).write_text((out / experiment.CONFIG_FILE).read_text())
     path = tmp_path / "eval.json"
     scripts.load("evaluate").main([str(unfinished.parent), str(out.parent), "--tasks", "4", "--json", str(path),
-                                   "--csv", str(tmp_path / "eval.csv")])
+                                   "--csv", str(tmp_path / "eval.csv"), "--html", str(tmp_path / "eval.html")])
     results = json.loads(path.read_text())["results"]
     assert set(results) == {str(out)}
     r = results[str(out)]
@@ -179,6 +179,8 @@ def test_evaluate_cli_on_a_folder_of_runs(base_run, tmp_path, capsys):
     assert f"warning: skipping {unfinished}: checkpoint folder {unfinished / experiment.POLICY_DIR} does not exist" \
         in shown.err
     assert len((tmp_path / "eval.csv").read_text().splitlines()) == 1 + 1
+    page = (tmp_path / "eval.html").read_text(encoding="utf-8")
+    assert "<caption>4 tasks (held-out:4)</caption>" in page and f"<td>{out}</td><td>1</td>" in page
 
 
 @pytest.mark.slow
@@ -240,17 +242,27 @@ def test_report_statistics_match_numpy():
     assert lo < x.mean() < hi and x.min() <= lo and hi <= x.max()
 
 
-def test_reproduce_tiny_writes_tables_figures_video(base_run, tmp_path):
+@pytest.fixture(scope="module")
+def tiny_reproduction(base_run, tmp_path_factory):
+    """The folder experiments/reproduce.py wrote at the tiny preset for nav / Base RL (after
+    base_run: its compilations are cached); skips where no offscreen OpenGL renders the video."""
     pytest.importorskip("PIL")
-    out = tmp_path / "repro"
+    out = tmp_path_factory.mktemp("repro")
     try:
         scripts.load("reproduce").main(["--preset", "tiny", "--envs", "nav", "--methods", "base", "--eval-tasks", "4",
-                                   "--video-steps", "20", "--set", f"num_outer_steps={OUTER_STEPS}", "--out", str(out)])
+                                        "--video-steps", "20", "--set", f"num_outer_steps={OUTER_STEPS}",
+                                        "--out", str(out)])
     except Exception as e:  # rendering needs an offscreen GL (MUJOCO_GL=osmesa or egl)
         if "gl" in type(e).__name__.lower() or "GL" in str(e):
             pytest.skip(f"no offscreen OpenGL here: {e}")
         raise
-    for name in ("results.md", "results.csv", "difficulty.png", "snapshots_nav.png", "rollout_nav.gif"):
+    return out
+
+
+def test_reproduce_tiny_writes_tables_figures_video(tiny_reproduction):
+    out = tiny_reproduction
+    for name in ("results.md", "results.csv", "difficulty.png", "learning.png", "snapshots_nav.png",
+                 "rollout_nav.gif", "report.html"):
         assert (out / name).stat().st_size > 0, name
     rows = (out / "results.csv").read_text().splitlines()
     assert len(rows) == 2 and "base" in rows[1]
@@ -266,6 +278,9 @@ def test_reproduce_tiny_writes_tables_figures_video(base_run, tmp_path):
         assert gif.n_frames > 1
     with Image.open(out / "difficulty.png") as png:
         assert png.size[0] > 100
+    page = (out / "report.html").read_text(encoding="utf-8")
+    assert "<caption>Main results</caption>" in page and "<td>Base RL</td>" in page
+    assert page.count('<img src="data:image/png;base64,') == 3 and page.count('<img src="data:image/gif;base64,') == 1
 
     # the same command again reuses the finished run (no training: metrics.csv untouched); another
     # config in the same folder is refused
@@ -327,3 +342,25 @@ def test_evaluate_cli_levels_are_for_the_quadruped(base_run):
     out, _ = base_run
     with pytest.raises(SystemExit, match="--level: quadruped"):
         scripts.load("evaluate").main([str(out), "--tasks", "4", "--level", "0.5"])
+
+
+def test_reproduce_learning_curve_has_points_only_where_episodes_ended(monkeypatch, tmp_path):
+    """An outer step whose rollouts ended no episode reports return 0 over no episodes: not a point
+    of the learning curve; difficulty has a point at every step."""
+    from gacl_jax import viz
+
+    reproduce = scripts.load("reproduce")
+    drawn = {}
+    monkeypatch.setattr(viz, "curves_figure", lambda panels, ylabel, path: drawn.setdefault(path.name, panels))
+    metrics = {"step": np.array([1.0, 1.0, 2.0, 2.0, 3.0, 3.0]), "seed": np.array([0.0, 1.0] * 3),
+               "env_steps_student": np.array([64.0, 64.0, 128.0, 128.0, 192.0, 192.0]),
+               "difficulty": np.array([0.1, 0.3, 0.2, 0.2, 0.4, np.nan]),
+               "student/return": np.array([0.0, 0.0, 2.0, 0.0, 1.0, 3.0]),
+               "student/episodes": np.array([0.0, 0.0, 1.0, 0.0, 2.0, 1.0])}
+    reproduce.curve_figures(tmp_path, {"nav": {"base": {"metrics": metrics}}})
+    x, y = drawn["learning.png"]["nav"]["Base RL"]
+    np.testing.assert_array_equal(x, [128.0, 192.0])
+    np.testing.assert_allclose(y, [2.0, 2.0])
+    x, y = drawn["difficulty.png"]["nav"]["Base RL"]
+    np.testing.assert_array_equal(x, [64.0, 128.0, 192.0])
+    np.testing.assert_allclose(y, [0.2, 0.2, 0.4])
