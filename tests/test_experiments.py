@@ -13,6 +13,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+import browser
 import gacl_jax as gj
 import scripts
 from gacl_jax import controllers, domains, experiment
@@ -292,6 +293,24 @@ def test_reproduce_tiny_writes_tables_figures_video(tiny_reproduction):
     assert metrics_file.stat().st_mtime_ns == before
     with pytest.raises(SystemExit, match="another or an unfinished run"):
         scripts.load("reproduce").main(args + ["--set", f"num_outer_steps={OUTER_STEPS + 1}"])
+
+
+def test_reproduce_report_opens_offline_in_a_browser(tiny_reproduction, tmp_path):
+    """report.html in headless Chromium: nothing on the console (the page's policy refuses any
+    load but its data: images, and says so there), every image an inlined one the browser
+    decoded, the table; the screenshot is saved in tmp_path."""
+    exe = browser.chromium()
+    if exe is None:
+        pytest.skip(f"no Chromium binary on PATH (looked for {', '.join(browser.NAMES)}): apt-get install chromium")
+    shown = browser.open_page(exe, tiny_reproduction / "report.html", tmp_path)
+    print(f"screenshot of report.html: {shown['screenshot']}")
+    assert shown["console"] == []
+    assert shown["tables"] == ["Main results"]
+    assert len(shown["images"]) == 4 and all(i["drawn"] and i["width"] > 0 and i["src"].startswith("data:image/")
+                                             for i in shown["images"]), shown["images"]
+    rollouts = [i for i in shown["images"] if "student on the first held-out task" in i["alt"]]
+    assert [(i["src"], i["width"], i["height"]) for i in rollouts] == [("data:image/gif;base64,", 320, 240)]
+    assert shown["screenshot"].stat().st_size > 0
 
 
 def test_reproduce_tables_cover_both_envs(tmp_path):
