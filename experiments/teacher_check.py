@@ -132,17 +132,12 @@ def summarise(metrics: dict, fraction: float = 0.1) -> dict:
 
 
 def plot(path: pathlib.Path, curves: dict) -> None:
-    import matplotlib
+    from gacl_jax import viz
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, axes = plt.subplots(1, 4, figsize=(18, 3.8))
+    fig, axes = viz.plt.subplots(1, 4, figsize=(18, 3.8))
     for name, m in curves.items():
         steps = np.arange(1, len(m["efficiency"]) + 1)
-        window = max(1, len(steps) // 100)
-        smooth = np.convolve(m["efficiency"], np.ones(window) / window, mode="valid")
-        axes[0].plot(steps[window - 1:], smooth, label=name)
+        axes[0].plot(steps, viz.smooth(m["efficiency"], max(1, len(steps) // 100)), label=name)
         updated = np.asarray(m["updated"]) > 0
         for ax, key in zip(axes[1:], ("explained_variance", "entropy", "value_loss")):
             ax.plot(steps[updated], np.asarray(m[key])[updated], label=name)
@@ -154,7 +149,7 @@ def plot(path: pathlib.Path, curves: dict) -> None:
     axes[0].legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
-    plt.close(fig)
+    viz.plt.close(fig)
 
 
 @cli.entry_point

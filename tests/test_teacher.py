@@ -1,6 +1,7 @@
 """The teacher's MDP: history ring buffer, transition buffer, method switches, grounding, and
 that a PPO teacher learns from synthetic students."""
 import functools
+import json
 
 import jax
 import jax.numpy as jnp
@@ -426,3 +427,10 @@ def test_paper_teacher_critic_fits_and_policy_finds_the_high_regret_zone():
     assert s["in_zone_last"] >= s["in_zone_first"] + 0.25, s  # the policy moved to each student's zone
     assert s["efficiency_last"] >= s["efficiency_first"] + 0.15, s
     assert s["entropy_last"] < s["entropy_first"] - 1.0, s
+
+
+def test_teacher_check_script_writes_its_table_and_figure(tmp_path, capsys):
+    scripts.load("teacher_check").main(["--horizons", "2", "--steps", "8", "--slots", "8", "--out", str(tmp_path)])
+    results = json.loads((tmp_path / "teacher_check.json").read_text())["results"]
+    assert set(results) == {"H_T=2"} and results["H_T=2"]["updates"] == 4
+    assert (tmp_path / "teacher_check.png").stat().st_size > 0 and "H_T=2" in capsys.readouterr().out
