@@ -31,10 +31,20 @@ def test_reference_only_needs_no_extra_tasks_but_the_others_do():
             gj.Config().override({"vae.data": data, "vae.extra_tasks": 0})
 
 
+def small_reference(cfg):
+    """Two valid tasks of cfg.env made without the generator's rejection sampling (cheap to compile)."""
+    if cfg.env == "quadruped":
+        return terrain.generate(jax.random.key(1), 2, cfg.terrain)
+    grids = np.zeros((2, barn.GRID_SIZE, barn.GRID_SIZE), np.uint8)
+    grids[:, [0, -1]] = 1
+    grids[1, 3:9, 10:14] = 1
+    return barn.make_tasks(grids)
+
+
 @pytest.mark.parametrize("env", ["nav", "quadruped"])
 def test_training_images_follow_vae_data(env):
-    cfg = gj.Config.preset(env, "tiny", reference_size=4).override({"vae.extra_tasks": 6})
-    reference = domains.make(cfg).reference
+    cfg = gj.Config.preset(env, "tiny").override({"vae.extra_tasks": 6})
+    reference = small_reference(cfg)
     images = {data: np.asarray(vae._training_images(cfg.override({"vae.data": data}), reference, jax.random.key(0)))
               for data in ("reference", "random", "reference+generator")}
     ref = np.asarray(vae._channels(cfg, reference))
@@ -47,9 +57,9 @@ def test_training_images_follow_vae_data(env):
 
 
 def test_vae_cache_tells_clutr_and_gacl_apart():
-    gacl = gj.Config.preset("nav", "tiny", reference_size=4)
+    gacl = gj.Config.preset("nav", "tiny")
     clutr = gacl.replace(method="clutr")
-    reference = domains.make(gacl).reference
+    reference = small_reference(gacl)
     key = jax.random.key(0)
     assert vae._cache_name(gacl, reference, key) != vae._cache_name(clutr, reference, key)
     assert vae._cache_name(gacl, reference, key) == vae._cache_name(gacl.replace(method="gacl_no_task"), reference, key)
@@ -79,23 +89,23 @@ def test_random_terrain_is_valid_and_unlike_the_generator():
 
 
 def test_nav_target_tasks_follow_cfg_barn():
-    """dr and the held-out maps draw from cfg.barn's generator, not the default one."""
-    default = gj.Config.preset("nav", "tiny", reference_size=4)
-    sparser = default.override({"barn.fill_probabilities": (0.1,)})
+    """dr and the held-out maps draw from cfg.barn's generator, not the default one (whose maps
+    are about 0.19 dense)."""
+    sparser = gj.Config.preset("nav", "tiny").override({"barn.fill_probabilities": (0.1,)})
+    reference = small_reference(sparser)
     key = jax.random.PRNGKey(domains.HELD_OUT_SEED)
-    a = np.asarray(domains.make(default).env.sample_target_tasks(key, 4).grid)
-    b = np.asarray(domains.make(sparser).env.sample_target_tasks(key, 4).grid)
-    assert b[:, 1:-1].mean() < a[:, 1:-1].mean() - 0.03
-    np.testing.assert_array_equal(b, np.asarray(barn.generate(key, 4, sparser.barn, return_grids=True)))
-    held = np.asarray(held_out_tasks(sparser, 4).grid)  # those maps, less any that is also a reference map
-    assert len(held) >= 1 and all(any(np.array_equal(h, x) for x in b) for h in held)
+    maps = np.asarray(domains.make(sparser, reference).env.sample_target_tasks(key, 4).grid)
+    np.testing.assert_array_equal(maps, np.asarray(barn.generate(key, 4, sparser.barn, return_grids=True)))
+    assert maps[:, 1:-1].mean() < 0.1
+    held = np.asarray(held_out_tasks(sparser, 4, reference=reference).grid)
+    np.testing.assert_array_equal(held, maps)
 
 
 def test_quadruped_target_tasks_follow_cfg_terrain():
-    default = gj.Config.preset("quadruped", "tiny", reference_size=4)
+    default = gj.Config.preset("quadruped", "tiny")
     changed = default.override({"terrain.bump_height": 0.05, "terrain.num_beams": 0})
-    a = held_out_tasks(default, 4, level=1.0)
-    b = held_out_tasks(changed, 4, level=1.0)
+    a = held_out_tasks(default, 4, reference=small_reference(default), level=1.0)
+    b = held_out_tasks(changed, 4, reference=small_reference(changed), level=1.0)
     assert not np.array_equal(np.asarray(a.floor), np.asarray(b.floor))
     assert float(np.max(np.asarray(b.ceiling - b.floor))) <= changed.terrain.free_gap + 1e-6
 
