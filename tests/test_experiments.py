@@ -105,12 +105,18 @@ def test_load_policy_is_the_trained_student(base_run):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))  # both [seeds, ...]
 
 
-def test_a_kept_policy_is_the_students_without_their_optimiser(base_run, tmp_path, capsys):
-    """export_policy keeps the chosen seeds' students small; load_policy, load_agents and
-    experiments/evaluate.py read the kept folder as they read the run."""
+@pytest.fixture(scope="module")
+def kept_run(base_run, tmp_path_factory):
     out, result = base_run
-    kept = tmp_path / "kept"
+    kept = tmp_path_factory.mktemp("kept") / "kept"
     scripts.load("export_policies").main([str(out), str(kept), "--seeds", "0"])
+    return out, result, kept
+
+
+def test_a_kept_policy_is_the_students_without_their_optimiser(kept_run, tmp_path):
+    """export_policy keeps the chosen seeds' students small; load_policy and load_agents read the
+    kept folder as they read the run."""
+    out, result, kept = kept_run
     assert sorted(p.name for p in kept.iterdir()) == [experiment.CONFIG_FILE, experiment.POLICY_FILE]
     cfg, agents = experiment.load_agents(kept)
     trained = result["state"].student
@@ -121,11 +127,15 @@ def test_a_kept_policy_is_the_students_without_their_optimiser(base_run, tmp_pat
     np.testing.assert_array_equal(gj.load_policy(kept)(obs), gj.load_policy(out)(obs))
     assert (kept / experiment.POLICY_FILE).stat().st_size < 0.6 * sum(
         np.asarray(x).nbytes for x in jax.tree.leaves(trained))  # no optimiser moments
-    capsys.readouterr()
-    scripts.load("evaluate").main([str(kept), "--tasks", "2"])
-    assert f"{kept}: success" in capsys.readouterr().out
     with pytest.raises(SystemExit, match="seeds: must be distinct seed indices in"):
         scripts.load("export_policies").main([str(out), str(tmp_path / "bad"), "--seeds", "3"])
+
+
+@pytest.mark.slow  # an evaluation compile; the CLI on run folders is tested by default above
+def test_evaluate_cli_reads_a_kept_policy(kept_run, capsys):
+    kept = kept_run[2]
+    scripts.load("evaluate").main([str(kept), "--tasks", "2"])
+    assert f"{kept}: success" in capsys.readouterr().out
 
 
 def test_the_final_table_puts_the_paper_metrics_first_and_no_spread_for_one_seed():
