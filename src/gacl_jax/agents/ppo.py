@@ -450,9 +450,9 @@ def update(cfg: PPOConfig, network: ActorCritic, agent_state: AgentState, transi
     # rollout's values standardised by the statistics that produced them (its raw outputs); the
     # targets are standardised by the same statistics, or at the first update (no statistics
     # yet) by the first batch's own. The statistics absorb the targets after the update.
-    return_stats = update_stats(agent_state.return_stats, returns[..., None])
-    old_values, targets = t.value, returns
+    old_values, targets, return_stats = t.value, returns, agent_state.return_stats
     if cfg.normalize_returns:
+        return_stats = update_stats(agent_state.return_stats, returns[..., None])
         first = agent_state.return_stats.count == 0
         target_stats = jax.tree.map(lambda fresh, old: jnp.where(first, fresh, old), return_stats,
                                     agent_state.return_stats)
@@ -498,8 +498,6 @@ def update(cfg: PPOConfig, network: ActorCritic, agent_state: AgentState, transi
     metrics["explained_variance"] = jnp.where(returns_var > 0, 1.0 - (returns - t.value).var() / returns_var, 0.0)
 
     obs_stats = update_stats(agent_state.obs_stats, t.obs) if cfg.normalize_obs else agent_state.obs_stats
-    if not cfg.normalize_returns:
-        return_stats = agent_state.return_stats
     new_state = AgentState(params=params, opt_state=opt_state, obs_stats=obs_stats, return_stats=return_stats,
                            updates=agent_state.updates + 1)
     return new_state, jax.tree.map(lambda x: x.astype(jnp.float32), metrics)
