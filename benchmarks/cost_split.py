@@ -150,7 +150,7 @@ def main(argv=None) -> int:
         if method == "gacl":
             from gacl_jax.curriculum.methods import task_vae
 
-            decode, _ = task_vae(mcfg, domains.make(mcfg).reference)  # the cached VAE make_train used
+            decode, _ = task_vae(mcfg, domains.make(mcfg))  # the cached VAE make_train used
             z = jax.random.normal(key, (B, mcfg.vae.latent_dim))
             rows.append(measure("vae decode", lambda z, k: jax.tree.leaves(decode(z, k)), z, key,
                                 repeats=args.repeats, trace_dir=args.trace))

@@ -44,7 +44,7 @@ from gacl_jax import cli
 
 def evaluate_policy(env, tasks, act, key) -> dict:
     """Mean episode metrics of `act(obs [n, O], key) -> actions [n, A]` on `tasks`."""
-    from gacl_jax.evaluate import run_episodes
+    from gacl_jax.evaluation import run_episodes
 
     out = run_episodes(env, lambda states, k: act(states.obs, k), tasks, key, env.config.episode_length)
     return {name: float(jnp.mean(value)) for name, value in out.items()}
@@ -134,7 +134,7 @@ def main(argv=None) -> dict:
 
     import gacl_jax as gj
     from gacl_jax.config import parse_overrides
-    from gacl_jax.evaluate import held_out_tasks
+    from gacl_jax.evaluation import held_out_tasks
 
     try:
         overrides = parse_overrides(args.set)

@@ -28,8 +28,6 @@ import jax
 from gacl_jax import cli
 from gacl_jax.report import Table, write_html
 
-NAV_METRICS = ("success", "progress", "steps_success", "return", "speed", "collision", "timeout")
-QUADRUPED_METRICS = ("success", "distance", "footstep_efficiency", "return")
 
 
 def run_folders(paths: list[str]) -> list[pathlib.Path]:
@@ -87,9 +85,8 @@ def main(argv=None) -> int:
             p.error(f"{flag} {path}: the folder {pathlib.Path(path).absolute().parent} does not exist")
 
     import gacl_jax as gj
-    from gacl_jax import checkpoint, experiment
-    from gacl_jax import evaluate as ev
-    from gacl_jax.controllers import CONTROLLERS
+    from gacl_jax import checkpoint, domains, experiment
+    from gacl_jax import evaluation as ev
 
     loaded = {}
     for folder in run_folders(args.runs):
@@ -105,10 +102,10 @@ def main(argv=None) -> int:
         raise SystemExit(f"evaluate one env at a time, got {sorted(envs) or 'none (pass --env or runs)'}")
     env_name = envs.pop()
     base_cfg = next(iter(loaded.values()))[0] if loaded else gj.Config.preset(env_name, "tiny")
-    if args.level is not None and (args.maps or env_name != "quadruped"):
+    if args.level is not None and (args.maps or not domains.get(env_name).has_levels):
         raise SystemExit("--level: quadruped generated tasks only (not with --maps, not for navigation)")
     key = jax.random.PRNGKey(args.seed)
-    metrics = NAV_METRICS if env_name == "nav" else QUADRUPED_METRICS
+    metrics = domains.get(env_name).metrics
     results, blocks = {}, []
     for level in args.level or [None]:
         if args.maps:
@@ -129,9 +126,9 @@ def main(argv=None) -> int:
             block[name + suffix] = ev.evaluate_student(cfg, agents, key, seed_axis=True, tasks=tasks)
             print(f"  {name + suffix}: success {block[name + suffix]['mean']['success']:.3f}", flush=True)
         if args.controllers:
-            if env_name != "nav":
+            if not domains.get(env_name).controllers:
                 raise SystemExit("--controllers: navigation only")
-            for name in CONTROLLERS:
+            for name in domains.get(env_name).controllers:
                 block[name] = ev.evaluate_controller(base_cfg, name, key, tasks=tasks)
                 print(f"  {name}: success {block[name]['mean']['success']:.3f}", flush=True)
         blocks.append((source, num_tasks, block))

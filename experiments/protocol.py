@@ -111,12 +111,12 @@ def limited_indices(maps: pathlib.Path) -> np.ndarray:
 
 def test_sets(cfg, reference_name: str, maps: pathlib.Path, num_tasks: int = NUM_TEST) -> dict:
     """{name: tasks} of the setting's test sets (module doc)."""
-    from gacl_jax import domains, evaluate
+    from gacl_jax import domains, evaluation
     from gacl_jax.tasks import barn
 
     if cfg.env == "quadruped":
-        return {f"level {level:g}": evaluate.held_out_tasks(cfg, num_tasks, level=level) for level in LEVELS}
-    sets = {"generated": evaluate.held_out_tasks(cfg, num_tasks)}
+        return {f"level {level:g}": evaluation.held_out_tasks(cfg, num_tasks, level=level) for level in LEVELS}
+    sets = {"generated": evaluation.held_out_tasks(cfg, num_tasks)}
     pool = barn.generate(jax.random.PRNGKey(HARD_SEED), 10 * num_tasks, cfg.barn)
     d_nav = np.asarray(domains.make(cfg, pool).difficulty(pool))
     hardest = np.argsort(-d_nav)[:num_tasks]
@@ -132,7 +132,7 @@ def test_sets(cfg, reference_name: str, maps: pathlib.Path, num_tasks: int = NUM
 
 def run(args) -> int:
     import gacl_jax as gj
-    from gacl_jax import experiment
+    from gacl_jax import evaluation, experiment
 
     if args.env == "quadruped" and args.reference != "generated250":
         raise SystemExit("error: --reference: the quadruped has only 'generated250'")
@@ -164,7 +164,7 @@ def run(args) -> int:
     cfg, agents = experiment.load_agents(folder)
     record = {"tasks": {}, "reports": {}}
     for name, tasks in test_sets(cfg, args.reference, pathlib.Path(args.maps), args.test_tasks).items():
-        report = gj.evaluate.evaluate_student(cfg, agents, jax.random.PRNGKey(1), seed_axis=True, tasks=tasks)
+        report = evaluation.evaluate_student(cfg, agents, jax.random.PRNGKey(1), seed_axis=True, tasks=tasks)
         record["tasks"][name] = report["num_tasks"]
         record["reports"][name] = {k: v for k, v in report.items() if k != "per_seed"} | {
             "per_seed": {k: np.asarray(v).tolist() for k, v in report["per_seed"].items()}}

@@ -45,8 +45,6 @@ LABELS = {"gacl": "GACL", "base": "Base RL", "manual": "Manual curriculum", "clu
           "dr": "DR (oracle: the deployment generator)", "gacl_no_grounding": "GACL w/o grounding",
           "gacl_no_task": "GACL w/o task tracking", "gacl_no_performance": "GACL w/o performance monitoring",
           "paired": "PAIRED (writes tasks directly)", "plr": "Robust PLR", "accel": "ACCEL", "gacl_plr": "GACL + PLR"}
-METRICS = {"nav": ("success", "progress", "steps_success", "return", "speed"),
-           "quadruped": ("success", "distance", "footstep_efficiency", "return")}
 SNAPSHOT_FRACTIONS = (0.25, 0.5, 0.75, 1.0)
 # figure: (metrics.csv column, the column counting the rows' episodes or None, y label)
 CURVES = {"difficulty.png": ("difficulty", None, "task difficulty (D_nav / D_loc)"),
@@ -148,7 +146,9 @@ def final_steps(metrics: dict) -> tuple[float, float]:
 def table(env: str, caption: str, methods: tuple[str, ...], runs: dict) -> Table:
     """One table: method, student steps, total steps, mean ± std per metric, for the methods of
     `methods` that are in `runs`."""
-    metrics = METRICS[env]
+    from gacl_jax import domains
+
+    metrics = domains.get(env).metrics
     rows = []
     for m in methods:
         if m not in runs:
@@ -174,6 +174,8 @@ def tables(runs: dict[str, dict]) -> list[tuple[str, list[Table]]]:
 
 
 def write_tables(out: pathlib.Path, runs: dict[str, dict]) -> None:
+    from gacl_jax import domains
+
     md, rows = ["# Results", ""], []
     for heading, env_tables in tables(runs):
         md += [f"## {heading}", ""]
@@ -186,8 +188,8 @@ def write_tables(out: pathlib.Path, runs: dict[str, dict]) -> None:
             rows.append({"env": env, "method": m, "label": LABELS[m], "oracle": m == "dr",
                          "seeds": r["per_seed"]["success"].shape[0],
                          "student_env_steps": student, "total_env_steps": total,
-                         **{f"{k}_mean": r["mean"][k] for k in METRICS[env]},
-                         **{f"{k}_std": r["std"][k] for k in METRICS[env]}})
+                         **{f"{k}_mean": r["mean"][k] for k in domains.get(env).metrics},
+                         **{f"{k}_std": r["std"][k] for k in domains.get(env).metrics}})
     (out / "results.md").write_text("\n".join(md))
     with open(out / "results.csv", "w", newline="") as f:
         # the envs have different metrics: every column of any row, blank where a row has none
@@ -219,7 +221,7 @@ def curve_figures(out: pathlib.Path, runs: dict[str, dict]) -> None:
 
 
 def snapshot_figure(out: pathlib.Path, env: str, run: dict) -> None:
-    from gacl_jax import experiment, viz
+    from gacl_jax import domains, experiment, viz
 
     snapshots = experiment.load_snapshots(run["folder"])
     steps = np.array(sorted(snapshots))
@@ -227,19 +229,19 @@ def snapshot_figure(out: pathlib.Path, env: str, run: dict) -> None:
     chosen = [int(steps[np.argmin(np.abs(steps - f * total))]) for f in SNAPSHOT_FRACTIONS]
     method = LABELS[run["cfg"].method]
     viz.snapshot_figure([(f"{method}: {int(100 * f)} % (outer step {s})", snapshots[s]) for f, s in zip(SNAPSHOT_FRACTIONS, chosen)],
-                        out / f"snapshots_{env}.png", "nav" if env == "nav" else "quadruped")
+                        out / f"snapshots_{env}.png", domains.get(env).draw_task)
 
 
 def rollout_video(out: pathlib.Path, env_name: str, run: dict, max_steps: int) -> None:
     """The trained student (first seed, mean action: `gj.load_policy`) on the first held-out task."""
     import gacl_jax as gj
-    from gacl_jax import domains, evaluate, viz
+    from gacl_jax import domains, evaluation, viz
 
     cfg = run["cfg"]
     env = domains.make_env(cfg)
-    task = jax.tree.map(lambda x: x[0], evaluate.held_out_tasks(cfg, 1))
+    task = jax.tree.map(lambda x: x[0], evaluation.held_out_tasks(cfg, 1))
     act = gj.load_policy(run["folder"])
-    qpos = evaluate.rollout(env, act, task, jax.random.PRNGKey(2), min(max_steps, env.config.episode_length))
+    qpos = evaluation.rollout(env, act, task, jax.random.PRNGKey(2), min(max_steps, env.config.episode_length))
     frames = env.render(qpos, task, width=320, height=240)
     viz.save_video(frames, out / f"rollout_{env_name}.gif", fps=max(1, round(1.0 / env.config.control_dt)))  # real time
 

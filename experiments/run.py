@@ -86,7 +86,7 @@ def main(argv=None) -> int:
 def train_and_evaluate(args) -> int:
     """main's work; the library's errors propagate (cli.entry_point turns each into one line)."""
     import gacl_jax as gj
-    from gacl_jax import checkpoint, experiment
+    from gacl_jax import checkpoint, domains, evaluation, experiment
     from gacl_jax.config import parse_overrides
     from gacl_jax.train import make_mesh
 
@@ -131,12 +131,13 @@ def train_and_evaluate(args) -> int:
         sweep = result["sweep"]
         seeds = f"{args.seeds} seeds, mean ± std over seeds" if args.seeds > 1 else "1 seed"
         title = f"held-out evaluation ({report['num_tasks']} tasks, {seeds})"
+        metrics = domains.get(cfg.env).metrics
         if sweep is None:
-            print(f"{title}:\n{gj.evaluate.format_report(report, cfg.env, args.seeds)}")
+            print(f"{title}:\n{evaluation.format_report(report, metrics, args.seeds)}")
         else:
             record["per_value"] = per_value_reports(report, sweep)
             for value, r in record["per_value"].items():
-                print(f"{title}, {sweep['field']}={value}:\n{gj.evaluate.format_report(r, cfg.env, args.seeds)}")
+                print(f"{title}, {sweep['field']}={value}:\n{evaluation.format_report(r, metrics, args.seeds)}")
         checkpoint.write_atomic(out / "evaluation.json", json.dumps(record, indent=2).encode())
     print(f"results in {out}")
     return 0
@@ -174,7 +175,7 @@ def parse_sweep(text):
 def per_value_reports(report, sweep):
     """{value: the evaluation report over that value's seeds, without its per_seed part (the
     whole report keeps every run's)}; runs are value-major (experiment.sweep_layout)."""
-    from gacl_jax import evaluate as ev
+    from gacl_jax import evaluation as ev
 
     values = sweep["values"]
     seeds = len(next(iter(report["per_seed"].values()))) // len(values)

@@ -243,13 +243,13 @@ def env_state(env, batch=()):
 
 @functools.cache
 def tiny_vae():
-    """(cfg, params) of an untrained tiny task VAE (latent_dim 32)."""
-    return NAV, vae.init_params(NAV, jax.random.key(0))
+    """(VAEConfig, codec, params) of an untrained tiny task VAE (latent_dim 32)."""
+    codec = domains.make_codec(NAV)
+    return NAV.vae, codec, vae.init_params(NAV.vae, codec, jax.random.key(0))
 
 
 def saved_vae(tmp):
-    cfg, params = tiny_vae()
-    return vae.save_vae(tmp / "vae", cfg, params)
+    return vae.save_vae(tmp / "vae", *tiny_vae())
 
 
 # ---- the table -----------------------------------------------------------------------------
@@ -258,7 +258,7 @@ def saved_vae(tmp):
 TABLE = [
     # config: each raises while the Config is built, before anything is traced or compiled
     ("config", "unknown method", lambda t: gj.Config(method="ppo"), ConfigError, "method: must be one of"),
-    ("config", "unknown env", lambda t: gj.Config(env="car"), ConfigError, "env: must be one of"),
+    ("config", "unknown env", lambda t: gj.Config(env="car"), ConfigError, "env: unknown domain 'car'"),
     ("config", "unknown preset", lambda t: gj.Config.preset("nav", "huge"), ConfigError, "preset: must be one of"),
     ("config", "num_envs = 0", lambda t: tiny(num_envs=0), ConfigError, "num_envs: must be > 0"),
     ("config", "negative rollout_steps", lambda t: tiny(rollout_steps=-16), ConfigError, "rollout_steps: must be > 0"),
@@ -302,7 +302,7 @@ TABLE = [
     ("config", "experiment.run with checkpoint_every = 0",
      lambda t: experiment.run(NAV, t / "run", checkpoint_every=0), ConfigError, "checkpoint_every: must be > 0, got 0"),
     ("config", "latent size that does not match a loaded VAE",
-     lambda t: vae.load_vae(saved_vae(t), tiny(**{"vae.latent_dim": 16})), ConfigError,
+     lambda t: vae.load_vae(saved_vae(t), tiny(**{"vae.latent_dim": 16}).vae, domains.make_codec(NAV)), ConfigError,
      "vae.latent_dim: the VAE checkpoint at"),
     ("config", "latents of another size than vae.latent_dim",
      lambda t: vae.decode(*tiny_vae(), jnp.zeros((2, 16))), TaskError, "z: expected shape [n, 32] (vae.latent_dim)"),
@@ -373,29 +373,29 @@ TABLE = [
                                                     ceiling=CEILING[None])),
      TaskError, "floor: 1 non-finite values"),
     # reference sets in memory (make_train's `reference`)
-    ("tasks", "an empty reference set", lambda t: reference.check_reference(NAV, nav_reference(0)), TaskError,
+    ("tasks", "an empty reference set", lambda t: domains.check_reference(NAV, nav_reference(0)), TaskError,
      "reference: holds no tasks"),
     ("tasks", "an unsolvable reference set",
-     lambda t: reference.check_reference(NAV, nav_reference(grid=unsolvable_grids())), TaskError,
+     lambda t: domains.check_reference(NAV, nav_reference(grid=unsolvable_grids())), TaskError,
      "reference: grids: 1 of 3 maps have no path"),
-    ("tasks", "a reference set that is not a task batch", lambda t: reference.check_reference(NAV, np.zeros((3, S, S))),
+    ("tasks", "a reference set that is not a task batch", lambda t: domains.check_reference(NAV, np.zeros((3, S, S))),
      TaskError, "reference: expected a NavTask batch for env 'nav', got ndarray"),
-    ("tasks", "terrain tasks as the nav reference set", lambda t: reference.check_reference(NAV, terrain_reference()),
+    ("tasks", "terrain tasks as the nav reference set", lambda t: domains.check_reference(NAV, terrain_reference()),
      TaskError, "reference: expected a NavTask batch for env 'nav', got TerrainTask"),
     ("tasks", "one map instead of a batch",
-     lambda t: reference.check_reference(NAV, nav_reference(1, grid=nav_reference(1).grid[0])), TaskError,
+     lambda t: domains.check_reference(NAV, nav_reference(1, grid=nav_reference(1).grid[0])), TaskError,
      "reference.grid: expected shape [n, H, W]"),
     ("tasks", "reference starts with NaN",
-     lambda t: reference.check_reference(NAV, nav_reference(start=with_entry(nav_reference().start, (1, 0), np.nan))),
+     lambda t: domains.check_reference(NAV, nav_reference(start=with_entry(nav_reference().start, (1, 0), np.nan))),
      TaskError, "reference.start: must be finite numbers, got dtype float32 with 1 non-finite values"),
     ("tasks", "reference goals of the wrong shape",
-     lambda t: reference.check_reference(NAV, nav_reference(goal=np.zeros((3, 3), np.float32))), TaskError,
+     lambda t: domains.check_reference(NAV, nav_reference(goal=np.zeros((3, 3), np.float32))), TaskError,
      "reference.goal: expected shape [3, 2], got [3, 3]"),
     ("tasks", "reference path_length of 0",
-     lambda t: reference.check_reference(NAV, nav_reference(path_length=np.array([30, 0, 30], np.int32))), TaskError,
+     lambda t: domains.check_reference(NAV, nav_reference(path_length=np.array([30, 0, 30], np.int32))), TaskError,
      "reference.path_length: must be in [1, 128], got 0 at index 1"),
     ("tasks", "terrain reference set with a NaN floor",
-     lambda t: reference.check_reference(QUAD, terrain_reference(floor=with_entry(terrain_reference().floor,
+     lambda t: domains.check_reference(QUAD, terrain_reference(floor=with_entry(terrain_reference().floor,
                                                                                   (1, 3, 4), np.nan))),
      TaskError, "reference: floor: 1 non-finite values (NaN or inf), first at index (1, 3, 4)"),
     # envs and policies: API misuse
@@ -556,9 +556,9 @@ def test_config_errors_come_before_any_tracing(tmp_path):
 def test_valid_inputs_pass(tmp_path):
     """The valid inputs the rows start from are accepted (so every row fails for its one change)."""
     tasks = nav_reference()
-    assert reference.check_reference(NAV, tasks) is tasks
+    assert domains.check_reference(NAV, tasks) is tasks
     tasks = terrain_reference()
-    assert reference.check_reference(QUAD, tasks) is tasks
+    assert domains.check_reference(QUAD, tasks) is tasks
     floor, ceiling = terrain.check_heightmaps(FLOOR, CEILING)
     np.testing.assert_array_equal(ceiling - floor, np.float32(TC.free_gap))
     np.testing.assert_array_equal(barn.check_grids(nav_reference().grid, require_solvable=True), nav_reference().grid)
@@ -582,7 +582,7 @@ def render_doc() -> str:
              "`RunFolderError` is `gacl_jax.experiment.RunFolderError` (a `ValueError`; `NoRunFolderError`, for a",
              "folder without config.json, is one and a `FileNotFoundError` too); all are `gacl_jax.GaclError`s,",
              "which the command-line scripts print as one line (`gacl_jax.cli`).",
-             "Reference sets given in memory are checked by `gacl_jax.tasks.reference.check_reference(cfg, tasks)`.",
+             "Reference sets given in memory are checked by `gacl_jax.domains.check_reference(cfg, tasks)`.",
              "Faults during a run (kills, damaged checkpoints, failed saves, a folder in use, NaN/inf) are in",
              "docs/faults.md.", ""]
     for group in dict.fromkeys(row[0] for row in TABLE):
@@ -741,10 +741,11 @@ def test_vae_params_of_another_latent_size_are_refused_before_compiling():
     from gacl_jax.tasks import vae
 
     cfg = gj.Config.preset("nav", "tiny", method="gacl")
-    other = vae.init_params(cfg.override({"vae.latent_dim": 16}), jax.random.key(0))
+    codec = domains.make_codec(cfg)
+    other = vae.init_params(cfg.override({"vae.latent_dim": 16}).vae, codec, jax.random.key(0))
     with pytest.raises(gj.ConfigError, match=r"vae\.latent_dim.*size 16.*latent_dim=32"):
         gj.make_train(cfg, vae_params=other)
-    wider = vae.init_params(cfg.override({"vae.hidden": 64}), jax.random.key(0))
+    wider = vae.init_params(cfg.override({"vae.hidden": 64}).vae, codec, jax.random.key(0))
     with pytest.raises(gj.ConfigError, match=r"vae\.widths"):
         gj.make_train(cfg, vae_params=wider)
 

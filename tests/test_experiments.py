@@ -17,7 +17,7 @@ import browser
 import gacl_jax as gj
 import scripts
 from gacl_jax import controllers, domains, experiment
-from gacl_jax import evaluate as ev
+from gacl_jax import evaluation as ev
 from gacl_jax.tasks import barn
 
 OUTER_STEPS = 4
@@ -141,12 +141,13 @@ def test_evaluate_cli_reads_a_kept_policy(kept_run, capsys):
 def test_the_final_table_puts_the_paper_metrics_first_and_no_spread_for_one_seed():
     per_seed = {m: np.array([0.5]) for m in ("return", "overflow", "speed", "success", "timeout", "collision",
                                              "progress", "steps_success", "finished", "nan_actions", "length")}
-    lines = ev.format_report(ev.report(per_seed, 10), "nav", seeds=1).splitlines()
-    assert [line.split()[0] for line in lines] == [*ev.PAPER_METRICS["nav"], "-" * len("steps_success"), "finished",
-                                                   "length", "nan_actions", "overflow", "return"]
+    nav = domains.get("nav").metrics
+    lines = ev.format_report(ev.report(per_seed, 10), nav, seeds=1).splitlines()
+    assert [line.split()[0] for line in lines] == [*nav, "-" * len("steps_success"), "finished",
+                                                   "length", "nan_actions", "overflow"]
     assert len({len(line) for line in lines if "--" not in line}) == 1 and "±" not in "".join(lines)  # aligned
     two = ev.format_report(ev.report({"success": np.array([0.4, 0.6]), "return": np.array([1.0, 3.0])}, 10),
-                           "quadruped", seeds=2)
+                           domains.get("quadruped").metrics, seeds=2)
     assert two.splitlines() == ["  success      0.500 ± 0.100", "  return       2.000 ± 1.000"]
 
 
@@ -167,8 +168,10 @@ def test_the_readme_explains_every_field_of_the_results():
         assert word in section
 
 
-def test_evaluate_module_and_function_both_callable():
-    assert callable(gj.evaluate) and gj.evaluate.report is ev.report
+def test_evaluate_is_a_plain_function():
+    import types
+
+    assert isinstance(gj.evaluate, types.FunctionType) and gj.evaluate is ev.evaluate
 
 
 def test_evaluate_cli_on_a_folder_of_runs(base_run, tmp_path, capsys):

@@ -10,7 +10,7 @@ from hypothesis import given, settings, strategies as st
 import gacl_jax as gj
 import scripts
 from gacl_jax import domains
-from gacl_jax.evaluate import held_out_tasks
+from gacl_jax.evaluation import held_out_tasks
 from gacl_jax.tasks import barn, terrain, vae
 
 
@@ -19,8 +19,8 @@ from gacl_jax.tasks import barn, terrain, vae
                                           ("plr", "reference"), ("accel", "reference"), ("gacl_plr", "reference"),
                                           ("clutr", "random")])
 def test_auto_vae_data_never_knows_the_generator(method, data):
-    assert vae.training_data(gj.Config(method=method)) == data
-    assert vae.training_data(gj.Config(method=method).override({"vae.data": "reference+generator"})) \
+    assert vae.training_config(gj.Config(method=method)).data == data
+    assert vae.training_config(gj.Config(method=method).override({"vae.data": "reference+generator"})).data \
         == "reference+generator"
 
 
@@ -45,9 +45,11 @@ def small_reference(cfg):
 def test_training_images_follow_vae_data(env):
     cfg = gj.Config.preset(env, "tiny").override({"vae.extra_tasks": 6})
     reference = small_reference(cfg)
-    images = {data: np.asarray(vae._training_images(cfg.override({"vae.data": data}), reference, jax.random.key(0)))
+    codec = domains.make_codec(cfg)
+    images = {data: np.asarray(vae._training_images(cfg.override({"vae.data": data}).vae, codec, reference,
+                                                    jax.random.key(0)))
               for data in ("reference", "random", "reference+generator")}
-    ref = np.asarray(vae._channels(cfg, reference))
+    ref = np.asarray(codec.to_image(reference))
     np.testing.assert_array_equal(images["reference"], ref)
     assert images["random"].shape == (6,) + ref.shape[1:]
     # no random level is a reference task, and the generator's tasks come after the reference set
@@ -61,8 +63,13 @@ def test_vae_cache_tells_clutr_and_gacl_apart():
     clutr = gacl.replace(method="clutr")
     reference = small_reference(gacl)
     key = jax.random.key(0)
-    assert vae._cache_name(gacl, reference, key) != vae._cache_name(clutr, reference, key)
-    assert vae._cache_name(gacl, reference, key) == vae._cache_name(gacl.replace(method="gacl_no_task"), reference, key)
+    codec = domains.make_codec(gacl)
+
+    def name(cfg):
+        return vae._cache_name(vae.training_config(cfg), codec, reference, key)
+
+    assert name(gacl) != name(clutr)
+    assert name(gacl) == name(gacl.replace(method="gacl_no_task"))
 
 
 @settings(max_examples=20, deadline=None)
@@ -123,7 +130,7 @@ def test_protocol_budgets_are_equal_student_or_equal_total_steps():
         size = protocol.SIZES[env]
         assert (cfg.num_envs, cfg.rollout_steps, cfg.num_outer_steps) == (size["num_envs"], size["rollout_steps"], n)
         assert cfg.num_envs * cfg.rollout_steps * n >= (25e6 if env == "nav" else 50e6)
-        assert vae.training_data(cfg) == "reference"  # the VAE knows T_real only
+        assert vae.training_config(cfg).data == "reference"  # the VAE knows T_real only
 
 
 @pytest.mark.slow

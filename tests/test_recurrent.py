@@ -15,7 +15,7 @@ from gacl_jax import ConfigError
 from gacl_jax.agents import ppo
 from gacl_jax.agents.networks import make_network
 from gacl_jax.envs.base import State
-from gacl_jax.evaluate import run_episodes
+from gacl_jax.evaluation import run_episodes
 
 # ---- a memory task --------------------------------------------------------------------------
 

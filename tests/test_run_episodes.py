@@ -7,7 +7,7 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from gacl_jax.evaluate import run_episodes
+from gacl_jax.evaluation import run_episodes
 from toy_env import PointMassEnv
 
 ENV = PointMassEnv(episode_length=12)

@@ -157,7 +157,7 @@ def test_epsilon_sweep_sets_the_teachers_grounding_probability():
 
     cfg = gj.Config.preset("nav", "tiny", method="gacl", reference_size=4)
     reference = gj.tasks.reference.generated_reference(jax.random.PRNGKey(3), 4, cfg.barn)
-    train = gj.make_train(cfg, reference=reference, vae_params=vae.init_params(cfg, jax.random.PRNGKey(0)))
+    train = gj.make_train(cfg, reference=reference, vae_params=vae.init_params(cfg.vae, domains.make_codec(cfg), jax.random.PRNGKey(0)))
     keys, hparams, per_run = experiment.sweep_layout(1, 0, {"field": "curriculum.epsilon", "values": [0.0, 1.0]})
     state, metrics = jax.jit(jax.vmap(lambda k, h: train.run(train.init(k, h), 1)))(keys, hparams)
     np.testing.assert_allclose(state.curriculum.epsilon, per_run)
@@ -200,7 +200,7 @@ def test_metrics_csv_and_summary_group_runs_by_value(tmp_path):
 
 
 def test_evaluation_reports_per_value():
-    from gacl_jax import evaluate as ev
+    from gacl_jax import evaluation as ev
 
     run = scripts.load("run")
     per_seed = {"success": np.array([0.0, 0.5, 1.0, 1.0]), "return": np.array([1.0, 2.0, 3.0, 5.0])}

@@ -18,10 +18,18 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 import gacl_jax as gj
+from gacl_jax import domains
+from gacl_jax.domains import nav
 from gacl_jax.tasks import barn, terrain, vae
 
 RADIUS = 2
 HELD_OUT = 50
+
+
+def space(cfg):
+    """(VAEConfig, codec) of `cfg`: what the VAE functions take."""
+    return vae.training_config(cfg), domains.make_codec(cfg)
+
 # The CPU quality run: small enough to train in well under a minute on two cores.
 QUICK = {"vae.widths": (16, 32, 64), "vae.hidden": 256, "vae.batch_size": 32, "vae.steps": 500,
          "vae.log_every": 250, "vae.kl_warmup_steps": 200, "vae.beta": 0.3, "vae.data": "reference"}
@@ -65,7 +73,7 @@ def np_cheapest_from_left(cost):
 
 def assert_valid_nav(grids):
     grids = np.asarray(grids)
-    lo, hi = vae.start_goal_rows(RADIUS)
+    lo, hi = nav.start_goal_rows(RADIUS)
     assert grids.dtype == np.uint8 and set(np.unique(grids)) <= {0, 1}
     assert (grids[:, [0, -1]] == 1).all(), "walls"
     assert (grids[:, lo:hi, :RADIUS + 1] == 0).all() and (grids[:, lo:hi, -RADIUS - 1:] == 0).all(), "start/goal"
@@ -87,14 +95,14 @@ def reference(split):
 @pytest.fixture(scope="module")
 def quick(reference):
     cfg = gj.Config().override(QUICK)
-    params, curve = vae.train_vae(cfg, reference, jax.random.key(0), return_curve=True)
+    params, curve = vae.train_vae(*space(cfg), reference, jax.random.key(0), return_curve=True)
     return cfg, params, curve
 
 
 @pytest.fixture(scope="module")
 def tiny(reference):
     cfg = gj.Config().override(TINY)
-    return cfg, vae.train_vae(cfg, reference, jax.random.key(1))
+    return cfg, vae.train_vae(*space(cfg), reference, jax.random.key(1))
 
 
 # ---- quality ----------------------------------------------------------------------------------
@@ -103,7 +111,7 @@ def tiny(reference):
 def held_out_iou(cfg, params, heldout):
     """Obstacle IoU of reconstructions (p > vae.threshold) of held-out maps, interior rows,
     pooled over the maps."""
-    pred = np.asarray(vae.reconstruct(cfg, params, barn.make_tasks(jnp.asarray(heldout))))
+    pred = np.asarray(vae.reconstruct(*space(cfg), params, barn.make_tasks(jnp.asarray(heldout))))
     assert pred.shape == heldout.shape and pred.dtype == np.float32
     assert ((pred >= 0) & (pred <= 1)).all()
     p, t = pred[:, 1:-1] > cfg.vae.threshold, heldout[:, 1:-1] == 1
@@ -114,7 +122,7 @@ def prior_decodes(cfg, params, reference):
     """Decodes of 256 z ~ N(0, I): share solvable before repair, share kept (not replaced),
     density and grids of the kept ones."""
     z = jax.random.normal(jax.random.key(5), (256, cfg.vae.latent_dim))
-    tasks, stats = vae.decode(cfg, params, z, reference=reference, key=jax.random.key(6))
+    tasks, stats = vae.decode(*space(cfg), params, z, reference=reference, key=jax.random.key(6))
     assert_valid_nav(tasks.grid)
     kept = ~np.asarray(stats["replaced"])
     return {"raw_solvable": np.mean(~np.asarray(stats["repaired"])), "kept": kept.mean(),
@@ -139,7 +147,7 @@ def test_soft_jaccard_matches_numpy(seed, scale, density):
     inter = (p * target).sum((1, 2, 3))
     union = p.sum((1, 2, 3)) + target.sum((1, 2, 3)) - inter
     want = 1.0 - np.where(union > 0, inter / np.maximum(union, 1e-300), 1.0)
-    got = np.asarray(vae.soft_jaccard_loss(jnp.asarray(logits), jnp.asarray(target)))
+    got = np.asarray(nav.soft_jaccard_loss(jnp.asarray(logits), jnp.asarray(target)))
     np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-5)
     assert ((got >= -1e-6) & (got <= 1 + 1e-6)).all()
 
@@ -151,12 +159,13 @@ def test_iou_loss_term_enters_the_objective():
     logits = jnp.asarray(rng.normal(size=(3, 30, 30, 1)) * 3, jnp.float32)
     target = jnp.asarray(rng.random((3, 30, 30, 1)) < 0.2, jnp.float32)
     cfg = gj.Config()
-    nll = np.asarray(vae._recon_nll(cfg, logits, target))
-    np.testing.assert_allclose(vae._recon_loss(cfg, logits, target), nll, rtol=1e-6)
-    weighted = cfg.override({"vae.iou_loss_weight": 1000.0})
-    jaccard = np.asarray(vae.soft_jaccard_loss(logits, target))
+    codec = domains.make_codec(cfg)
+    nll = np.asarray(codec.nll(logits, target))
+    np.testing.assert_allclose(codec.loss(logits, target), nll, rtol=1e-6)
+    weighted = domains.make_codec(cfg.override({"vae.iou_loss_weight": 1000.0}))
+    jaccard = np.asarray(nav.soft_jaccard_loss(logits, target))
     assert (jaccard > 0.5).all()
-    np.testing.assert_allclose(vae._recon_loss(weighted, logits, target), nll + 1000.0 * jaccard, rtol=1e-5)
+    np.testing.assert_allclose(weighted.loss(logits, target), nll + 1000.0 * jaccard, rtol=1e-5)
 
 
 def test_quick_quality(quick, reference, split):
@@ -184,7 +193,7 @@ def test_slow_quality(reference, split):
     latent 16 / 64 / 128 give 0.31 / 0.47 / 0.49. Real maps alone are memorised (training
     maps 0.66, held-out 0.27), hence the generated ones."""
     cfg = gj.Config().override(SLOW)
-    params = vae.train_vae(cfg, reference, jax.random.key(0))
+    params = vae.train_vae(*space(cfg), reference, jax.random.key(0))
     assert held_out_iou(cfg, params, split[1]) >= 0.40
     prior = prior_decodes(cfg, params, reference)
     assert prior["raw_solvable"] >= 0.65 and prior["kept"] >= 0.99
@@ -206,7 +215,7 @@ def test_decode_always_valid(quick, reference, seed, log_scale):
     start and goal areas; a replaced decode is a reference task."""
     cfg, params, _ = quick
     z = jax.random.normal(jax.random.key(seed), (8, cfg.vae.latent_dim)) * 10.0 ** log_scale
-    tasks, stats = vae.decode(cfg, params, z, reference=reference, key=jax.random.key(seed))
+    tasks, stats = vae.decode(*space(cfg), params, z, reference=reference, key=jax.random.key(seed))
     assert_valid_nav(tasks.grid)
     replaced = np.asarray(stats["replaced"])
     ref = {tuple(g.ravel()) for g in np.asarray(reference.grid)}
@@ -219,13 +228,13 @@ def test_decode_repairs_non_finite_latents(quick, reference):
     cfg, params, _ = quick
     z = jnp.zeros((8, cfg.vae.latent_dim)).at[0, 0].set(jnp.nan).at[1].set(jnp.inf).at[2, :4].set(-jnp.inf)
     z = z.at[3, 1:].set(1e6).at[3, 0].set(jnp.inf).at[4, 0].set(jnp.nan)
-    tasks, _ = vae.decode(cfg, params, z, reference=reference, key=jax.random.key(0))
+    tasks, _ = vae.decode(*space(cfg), params, z, reference=reference, key=jax.random.key(0))
     assert_valid_nav(tasks.grid)
     np.testing.assert_array_equal(tasks.grid[0], tasks.grid[5])  # NaN -> 0: row 5 is all zeros
     np.testing.assert_array_equal(tasks.grid[4], tasks.grid[5])
 
 
-_repair = jax.jit(vae.repair_grids, static_argnums=1)
+_repair = jax.jit(nav.repair_grids, static_argnums=1)
 
 
 @settings(max_examples=10, deadline=None)
@@ -234,7 +243,7 @@ def test_repair_makes_any_map_solvable(seed, density):
     """repair_grids on random maps of any density: solvable after, untouched if it already was,
     and carving only removes obstacles."""
     grids = (np.random.default_rng(seed).random((6, 30, 30)) < density).astype(np.uint8)
-    fixed = np.asarray(vae.clear_start_goal(jnp.asarray(grids), RADIUS))
+    fixed = np.asarray(nav.clear_start_goal(jnp.asarray(grids), RADIUS))
     out, repaired, valid = (np.asarray(a) for a in _repair(jnp.asarray(grids), RADIUS))
     assert valid.all()
     assert_valid_nav(out)
@@ -249,7 +258,7 @@ def test_repair_keeps_real_maps(split, seed):
     grids = jnp.asarray(split[0][np.random.default_rng(seed).choice(len(split[0]), 6, replace=False)])
     out, repaired, valid = _repair(grids, RADIUS)
     assert np.asarray(valid).all() and not np.asarray(repaired).any()
-    np.testing.assert_array_equal(out, vae.clear_start_goal(grids, RADIUS))
+    np.testing.assert_array_equal(out, nav.clear_start_goal(grids, RADIUS))
 
 
 @settings(max_examples=10, deadline=None)
@@ -258,12 +267,12 @@ def test_cheapest_path_matches_dijkstra(seed):
     rng = np.random.default_rng(seed)
     cost = rng.integers(1, 50, (30, 30)).astype(np.float32)
     cost[rng.random((30, 30)) < 0.2] = np.inf
-    got = np.asarray(jax.jit(vae._cheapest_from_left)(jnp.asarray(cost)))
+    got = np.asarray(jax.jit(nav._cheapest_from_left)(jnp.asarray(cost)))
     want = np_cheapest_from_left(cost.astype(np.float64))
     np.testing.assert_allclose(got, want, rtol=1e-6)
     finite = np.isfinite(want[:, -1])
     if finite.any():
-        path = np.asarray(vae._backtrack(jnp.asarray(got), jnp.argmin(jnp.asarray(got[:, -1]))))
+        path = np.asarray(nav._backtrack(jnp.asarray(got), jnp.argmin(jnp.asarray(got[:, -1]))))
         assert path[:, 0].any() and path[:, -1].any()
         assert np.isclose(cost[path].sum(), want[:, -1].min(), rtol=1e-6)
 
@@ -275,13 +284,13 @@ def test_shapes_jit_and_vmap(quick, reference):
     cfg, params, _ = quick
     n, latent = 8, cfg.vae.latent_dim
     sub = jax.tree.map(lambda x: x[:n], reference)
-    mean, logvar = vae.encode(cfg, params, sub)
+    mean, logvar = vae.encode(*space(cfg), params, sub)
     assert mean.shape == logvar.shape == (n, latent)
-    jit_mean, _ = jax.jit(lambda p, t: vae.encode(cfg, p, t))(params, sub)
+    jit_mean, _ = jax.jit(lambda p, t: vae.encode(*space(cfg), p, t))(params, sub)
     np.testing.assert_allclose(jit_mean, mean, rtol=1e-5, atol=1e-5)
     z = jax.random.normal(jax.random.key(0), (2, n, latent)) * jnp.array([1.0, 30.0])[:, None, None]
     keys = jax.random.split(jax.random.key(1), 2)
-    decode = lambda z, k: vae.decode(cfg, params, z, reference=reference, key=k)  # noqa: E731
+    decode = lambda z, k: vae.decode(*space(cfg), params, z, reference=reference, key=k)  # noqa: E731
     tasks, stats = jax.jit(jax.vmap(decode))(z, keys)
     assert tasks.grid.shape == (2, n, 30, 30) and tasks.path.shape == (2, n, barn.MAX_PATH, 2)
     assert stats["repaired"].shape == stats["replaced"].shape == (2, n)
@@ -294,15 +303,15 @@ def test_shapes_jit_and_vmap(quick, reference):
 def test_bad_inputs(tiny, reference):
     cfg, params = tiny
     with pytest.raises(gj.TaskError, match="z: expected shape"):
-        vae.decode(cfg, params, jnp.zeros((2, cfg.vae.latent_dim + 1)))
+        vae.decode(*space(cfg), params, jnp.zeros((2, cfg.vae.latent_dim + 1)))
     with pytest.raises(gj.TaskError, match="key"):
-        vae.decode(cfg, params, jnp.zeros((2, cfg.vae.latent_dim)), reference=reference)
+        vae.decode(*space(cfg), params, jnp.zeros((2, cfg.vae.latent_dim)), reference=reference)
     with pytest.raises(gj.TaskError, match=r"tasks.grid: expected shape \[n, 30, 30\]"):
-        vae.encode(cfg, params, reference.replace(grid=reference.grid[0]))
+        vae.encode(*space(cfg), params, reference.replace(grid=reference.grid[0]))
     with pytest.raises(gj.TaskError, match="values must be 0"):
-        vae.train_vae(cfg, reference.replace(grid=reference.grid * 2), jax.random.key(0))
+        vae.train_vae(*space(cfg), reference.replace(grid=reference.grid * 2), jax.random.key(0))
     with pytest.raises(gj.TaskError, match="NavTask"):
-        vae.encode(cfg, params, reference.grid)
+        vae.encode(*space(cfg), params, reference.grid)
 
 
 @pytest.mark.parametrize("field,value", [("vae.latent_dim", 0), ("vae.widths", ()), ("vae.beta", -1.0),
@@ -326,58 +335,58 @@ def test_replaced_share_warning():
 
 def test_save_load_round_trip(tiny, tmp_path):
     cfg, params = tiny
-    vae.save_vae(tmp_path / "v", cfg, params)
-    vae.save_vae(tmp_path / "v", cfg, params)  # overwriting works
-    loaded = vae.load_vae(tmp_path / "v", cfg)
+    vae.save_vae(tmp_path / "v", *space(cfg), params)
+    vae.save_vae(tmp_path / "v", *space(cfg), params)  # overwriting works
+    loaded = vae.load_vae(tmp_path / "v", *space(cfg))
     assert jax.tree.structure(loaded) == jax.tree.structure(params)
     for a, b in zip(jax.tree.leaves(loaded), jax.tree.leaves(params)):
         assert a.dtype == b.dtype and np.array_equal(np.asarray(a), np.asarray(b))
     # training settings may differ; the network may not
-    vae.load_vae(tmp_path / "v", cfg.override({"vae.steps": 7, "vae.beta": 0.1}))
+    vae.load_vae(tmp_path / "v", *space(cfg.override({"vae.steps": 7, "vae.beta": 0.1})))
 
 
 def test_load_errors(tiny, tmp_path):
     cfg, params = tiny
-    path = vae.save_vae(tmp_path / "v", cfg, params)
+    path = vae.save_vae(tmp_path / "v", *space(cfg), params)
     with pytest.raises(gj.ConfigError, match=r"vae\.latent_dim"):
-        vae.load_vae(path, cfg.override({"vae.latent_dim": 4}))
+        vae.load_vae(path, *space(cfg.override({"vae.latent_dim": 4})))
     with pytest.raises(gj.ConfigError, match=r"^env"):
-        vae.load_vae(path, cfg.replace(env="quadruped"))
+        vae.load_vae(path, *space(cfg.replace(env="quadruped")))
     with pytest.raises(FileNotFoundError, match="no VAE checkpoint"):
-        vae.load_vae(tmp_path / "missing", cfg)
+        vae.load_vae(tmp_path / "missing", *space(cfg))
     corrupt = tmp_path / "corrupt"
     shutil.copytree(path, corrupt)
     for f in (p for p in corrupt.rglob("*") if p.is_file() and "meta" not in str(p.relative_to(corrupt))):
         f.write_bytes(b"garbage")
     with pytest.raises(ValueError, match="corrupt"):
-        vae.load_vae(corrupt, cfg)
+        vae.load_vae(corrupt, *space(cfg))
     (tmp_path / "empty").mkdir()
     with pytest.raises(ValueError, match="corrupt"):
-        vae.load_vae(tmp_path / "empty", cfg)
+        vae.load_vae(tmp_path / "empty", *space(cfg))
 
 
 def test_pretrained_vae_cache(tiny, reference, tmp_path):
     cfg, params = tiny
     key = jax.random.key(1)
-    trained = vae.pretrained_vae(cfg, reference, key, cache_dir=tmp_path)
+    trained = vae.pretrained_vae(*space(cfg), reference, key, cache_dir=tmp_path)
     saved = list(tmp_path.iterdir())
     assert len(saved) == 1
     for a, b in zip(jax.tree.leaves(trained), jax.tree.leaves(params)):  # same key, same VAE
         np.testing.assert_array_equal(a, b)
     marker = saved[0] / "loaded_from_cache"
     marker.write_text("")
-    again = vae.pretrained_vae(cfg, reference, key, cache_dir=tmp_path)
+    again = vae.pretrained_vae(*space(cfg), reference, key, cache_dir=tmp_path)
     assert marker.exists() and len(list(tmp_path.iterdir())) == 1
     for a, b in zip(jax.tree.leaves(again), jax.tree.leaves(params)):
         np.testing.assert_array_equal(a, b)
     mirrored = reference.replace(grid=reference.grid[:, ::-1])  # other data of the same shape: no new compile
-    vae.pretrained_vae(cfg, mirrored, key, cache_dir=tmp_path)
+    vae.pretrained_vae(*space(cfg), mirrored, key, cache_dir=tmp_path)
     assert len(list(tmp_path.iterdir())) == 2
 
 
 def test_checkpoint_paths_are_plain_folders(tiny, tmp_path):
     cfg, params = tiny
-    path = vae.save_vae(tmp_path / "a" / "b", cfg, params)
+    path = vae.save_vae(tmp_path / "a" / "b", *space(cfg), params)
     assert isinstance(path, pathlib.Path) and path.is_dir() and path.is_absolute()
     assert not [p for p in tmp_path.rglob("*tmp*")]
 
@@ -397,16 +406,16 @@ def test_terrain_vae_decodes_valid_tasks():
     cfg = gj.Config(env="quadruped").override(TINY)
     tc = cfg.terrain
     tasks = terrain.generate(jax.random.key(0), 8, tc)
-    params = vae.init_params(cfg, jax.random.key(1))
-    heights = np.asarray(vae.reconstruct(cfg, params, tasks))  # encode, then decode the means
+    params = vae.init_params(*space(cfg), jax.random.key(1))
+    heights = np.asarray(vae.reconstruct(*space(cfg), params, tasks))  # encode, then decode the means
     assert heights.shape == (8, 2, *tc.grid_shape) and heights.dtype == np.float32
     z = jax.random.normal(jax.random.key(2), (6, cfg.vae.latent_dim)) * jnp.array([0, 1, 10, 1e3, 1e6, jnp.nan])[:, None]
-    out, stats = vae.decode(cfg, params, z)
+    out, stats = vae.decode(*space(cfg), params, z)
     assert out.floor.shape == out.ceiling.shape == (6, *tc.grid_shape)
     assert_valid_terrain(out, tc)
     assert not np.asarray(stats["replaced"]).any() and np.asarray(stats["repaired"]).dtype == bool
     with pytest.raises(gj.TaskError, match="tasks.floor"):
-        vae.encode(cfg, params, tasks.replace(floor=tasks.floor[:, :10]))
+        vae.encode(*space(cfg), params, tasks.replace(floor=tasks.floor[:, :10]))
 
 
 @pytest.mark.slow
@@ -414,10 +423,10 @@ def test_terrain_vae_trains():
     cfg = gj.Config(env="quadruped").override({**QUICK, "vae.steps": 300,
                                                    "vae.data": "reference+generator", "vae.extra_tasks": 200})
     tasks = terrain.generate(jax.random.key(0), 64, cfg.terrain)
-    params, curve = vae.train_vae(cfg, tasks, jax.random.key(1), return_curve=True)
+    params, curve = vae.train_vae(*space(cfg), tasks, jax.random.key(1), return_curve=True)
     assert curve["recon"][-50:].mean() < 0.5 * curve["recon"][:10].mean()
-    heights = np.asarray(vae.reconstruct(cfg, params, tasks))
+    heights = np.asarray(vae.reconstruct(*space(cfg), params, tasks))
     truth = np.stack([tasks.floor, tasks.ceiling], 1)
     assert np.abs(heights - truth).mean() < 0.1  # metres
-    out, _ = vae.decode(cfg, params, jax.random.normal(jax.random.key(2), (16, cfg.vae.latent_dim)))
+    out, _ = vae.decode(*space(cfg), params, jax.random.normal(jax.random.key(2), (16, cfg.vae.latent_dim)))
     assert_valid_terrain(out, cfg.terrain)

@@ -60,7 +60,7 @@ from gacl_jax.validation import ConfigError, GaclError, TaskError  # noqa: E402
 
 # The training stack is imported on first use, so `import gacl_jax` stays light.
 _LAZY = {"make_train": "gacl_jax.train", "TrainOutput": "gacl_jax.train", "TrainState": "gacl_jax.train",
-         "evaluate": "gacl_jax.evaluate", "load_policy": "gacl_jax.experiment"}
+         "evaluate": "gacl_jax.evaluation", "load_policy": "gacl_jax.experiment"}
 
 
 def __getattr__(name):

@@ -12,17 +12,18 @@ import json
 import typing
 from typing import Any
 
+from gacl_jax import domains
 from gacl_jax import validation as v
 from gacl_jax.agents.ppo import PPOConfig, check_batch
 from gacl_jax.curriculum.teacher import CurriculumConfig
-from gacl_jax.envs.navigation import ACTUATOR_TIME_CONSTANT, NavEnvConfig
+from gacl_jax.envs.navigation import NavEnvConfig
 from gacl_jax.envs.quadruped import QuadrupedEnvConfig
 from gacl_jax.envs.randomisation import PhysicsRandomisation
 from gacl_jax.tasks.barn import BarnConfig
 from gacl_jax.tasks.terrain import TerrainConfig
 from gacl_jax.tasks.vae import VAEConfig
 
-ENVS = ("nav", "quadruped")
+ENVS = domains.BUILTIN  # the CLIs' choices; Config.env takes any registered domain (gacl_jax.domains)
 METHODS = ("gacl", "gacl_no_grounding", "gacl_no_task", "gacl_no_performance", "clutr", "paired", "base",
            "manual", "dr", "plr", "accel", "gacl_plr")
 PRESETS = ("tiny", "quick", "session", "paper")
@@ -30,7 +31,8 @@ PRESETS = ("tiny", "quick", "session", "paper")
 
 @dataclasses.dataclass(frozen=True)
 class Config:
-    """A whole run. Sizes: `num_envs` parallel envs (one task slot each) run `rollout_steps` env
+    """A whole run. `env`: the domain's name (`gacl_jax.domains`: nav, quadruped, or one
+    registered). Sizes: `num_envs` parallel envs (one task slot each) run `rollout_steps` env
     steps per outer step; `num_outer_steps` outer steps in all ("epochs" in the paper).
     `reference_size`: how many tasks the generated default reference set holds (a user's own set
     replaces it); `manual_stages`: the manual curriculum's number of equal stages; `physics`: the
@@ -59,7 +61,7 @@ class Config:
     physics: PhysicsRandomisation = PhysicsRandomisation()
 
     def __post_init__(self):
-        v.one_of("env", self.env, ENVS)
+        spec = domains.get(self.env)  # ConfigError naming env for an unregistered domain
         v.one_of("method", self.method, METHODS)
         v.positive("num_envs", self.num_envs, integer=True)
         v.positive("rollout_steps", self.rollout_steps, integer=True)
@@ -80,15 +82,7 @@ class Config:
         check_batch(self.teacher, self.curriculum.teacher_horizon, self.num_envs, "teacher")
         v.require(self.teacher.recurrent == "none", "teacher.recurrent",
                   f"must be 'none': the teacher reads its history window directly, got {self.teacher.recurrent!r}")
-        if self.env == "nav":
-            # the velocity actuators' time constant is mass / gain: its shortest randomised value
-            # must still hold the substep that NavEnvConfig checks against the nominal one
-            fastest = self.physics.motor[1] / self.physics.mass[0]
-            substep = self.nav.control_dt / self.nav.substeps
-            v.require(substep * fastest <= ACTUATOR_TIME_CONSTANT + 1e-9, "physics.motor",
-                      f"with nav, motor high / mass low = {fastest:.3g} shortens the actuator time constant to "
-                      f"{ACTUATOR_TIME_CONSTANT / fastest:.3g} s, below the substep nav.control_dt / nav.substeps = "
-                      f"{substep:.3g} s (explicit Euler); lower it or raise nav.substeps")
+        spec.check_config(self)
 
     # ---- building -------------------------------------------------------------------------
 
@@ -96,7 +90,7 @@ class Config:
     def preset(cls, env: str, size: str = "quick", **overrides: Any) -> "Config":
         """The preset `size` (tiny, quick, session, paper) for `env`, then dotted `overrides`
         such as `{"student.learning_rate": 1e-3}` (or keyword arguments `num_envs=64`)."""
-        v.one_of("env", env, ENVS)
+        domains.get(env)
         v.one_of("preset", size, PRESETS)
         base = _PRESETS[size](env)
         return base.override(overrides)

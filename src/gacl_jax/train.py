@@ -218,10 +218,10 @@ def make_train(cfg: Config, reference: Any = None, vae_params: Any = None, verbo
     """Build `train(key, hparams=None) -> TrainOutput` for `cfg`.
 
     reference:  the reference task set T_real (a task pytree with a leading axis); default: the
-                library's own generator (see `domains.default_reference`).
+                domain's default reference set (`DomainSpec.default_reference`).
     vae_params: a trained task VAE; default: trained here on `reference` (methods that need one).
-    domain:     a custom `domains.Domain` (env, reference tasks, difficulty) instead of cfg.env's,
-                e.g. over `envs.wrappers.TaskAdapter`; methods `domains.CUSTOM_METHODS` only.
+    domain:     a hand-made `domains.Domain` instead of the registered one of cfg.env, e.g. over
+                `envs.wrappers.TaskAdapter`; without a codec, `domains.CODECLESS_METHODS` only.
     hparams:    {SWEEPABLE field: float []}: values that replace cfg's for this run, traced, so
                 `jax.vmap(train)(keys, hparams)` sweeps them in one program (default: cfg's).
     With `cfg.physics` on, the student env runs randomised physics (envs/randomisation.py).

@@ -5,7 +5,7 @@ Everything here runs on the host with matplotlib (Agg) and Pillow; nothing is ji
 from __future__ import annotations
 
 import pathlib
-from typing import Mapping, Sequence
+from typing import Callable, Mapping, Sequence
 
 import matplotlib
 
@@ -58,26 +58,14 @@ def curves_figure(panels: Mapping[str, Mapping[str, tuple[np.ndarray, np.ndarray
     return path
 
 
-def snapshot_figure(snapshots: Sequence[tuple[str, dict]], path, kind: str) -> pathlib.Path:
-    """Tasks the teacher wrote at several points of training: snapshots = [(label, task fields)].
-
-    kind "nav": occupancy grids as images (obstacles black); "quadruped": floor and ceiling as 3D
-    surfaces (floor brown, ceiling translucent blue)."""
+def snapshot_figure(snapshots: Sequence[tuple[str, dict]], path, draw_task: Callable) -> pathlib.Path:
+    """Tasks the teacher wrote at several points of training, one panel each: snapshots =
+    [(label, task fields {name: [k, ...]})], the first task of each drawn by a domain's
+    `DomainSpec.draw_task(fig, (rows, cols, index), task) -> axes`."""
     n = len(snapshots)
     fig = plt.figure(figsize=(3.2 * n, 3.4))
     for i, (label, task) in enumerate(snapshots):
-        if kind == "nav":
-            ax = fig.add_subplot(1, n, i + 1)
-            ax.imshow(np.asarray(task["grid"])[0], cmap="gray_r", vmin=0, vmax=1, origin="lower")
-            ax.set_xticks([])
-            ax.set_yticks([])
-        else:
-            ax = fig.add_subplot(1, n, i + 1, projection="3d")
-            floor, ceiling = np.asarray(task["floor"])[0], np.asarray(task["ceiling"])[0]
-            xs, ys = np.meshgrid(np.arange(floor.shape[0]), np.arange(floor.shape[1]), indexing="ij")
-            ax.plot_surface(xs, ys, floor, color="saddlebrown", linewidth=0, antialiased=False)
-            ax.plot_surface(xs, ys, ceiling, color="steelblue", alpha=0.35, linewidth=0, antialiased=False)
-            ax.set_axis_off()
+        ax = draw_task(fig, (1, n, i + 1), {name: np.asarray(x)[0] for name, x in task.items()})
         ax.set_title(label, fontsize=9)
     fig.tight_layout()
     path = pathlib.Path(path)

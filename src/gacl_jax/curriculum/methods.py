@@ -222,37 +222,39 @@ def vae_cache_dir() -> pathlib.Path:
     return pathlib.Path(os.environ.get("GACL_JAX_VAE_CACHE", pathlib.Path.home() / ".cache" / "gacl_jax" / "vae"))
 
 
-def task_vae(cfg, reference: Any, vae_params=None, verbose: bool = False) -> tuple[Callable, jax.Array]:
+def task_vae(cfg, domain, vae_params=None, verbose: bool = False) -> tuple[Callable, jax.Array]:
     """(decode(z [S, L], key) -> (tasks [S], stats), reference latents [N, L] (encoded means))
-    of the frozen task VAE `vae_params`, pretrained here on `reference` when None."""
+    of the frozen task VAE `vae_params` over `domain`'s codec, pretrained here on its reference
+    set when None."""
     from gacl_jax.tasks import vae
 
+    vc, codec, reference = vae.training_config(cfg), domain.codec, domain.reference
     if vae_params is not None:
-        check_vae_params(cfg, vae_params)
+        check_vae_params(vc, codec, vae_params)
     if vae_params is None:
-        vae_params = vae.pretrained_vae(cfg, reference, jax.random.PRNGKey(VAE_SEED), cache_dir=vae_cache_dir(),
-                                        verbose=verbose)
-    latents, _ = vae.encode(cfg, vae_params, reference)
+        vae_params = vae.pretrained_vae(vc, codec, reference, jax.random.PRNGKey(VAE_SEED),
+                                        cache_dir=vae_cache_dir(), verbose=verbose)
+    latents, _ = vae.encode(vc, codec, vae_params, reference)
 
     def decode(z, key):
-        return vae.decode(cfg, vae_params, z, reference=reference, key=key)
+        return vae.decode(vc, codec, vae_params, z, reference=reference, key=key)
 
     return decode, latents
 
 
-def check_vae_params(cfg, vae_params) -> None:
+def check_vae_params(vc, codec, vae_params) -> None:
     """ConfigError naming `vae.latent_dim` (or `vae.widths` for another architecture) unless
-    `vae_params` have the shapes that cfg.vae builds; checked before anything compiles."""
+    `vae_params` have the shapes that `vc` builds over `codec`; checked before anything compiles."""
     from gacl_jax import validation as v
     from gacl_jax.tasks import vae
 
-    want = jax.eval_shape(lambda: vae.init_params(cfg, jax.random.key(0)))
+    want = jax.eval_shape(lambda: vae.init_params(vc, codec, jax.random.key(0)))
     try:  # the decoder's first dense layer reads the latent
         latent = jnp.shape(vae_params["params"]["decoder"]["Dense_0"]["kernel"])[0]
     except (KeyError, TypeError, IndexError):
         latent = None
-    v.require(latent == cfg.vae.latent_dim, "vae.latent_dim",
-              f"the given vae_params decode latents of size {latent}, the config has latent_dim={cfg.vae.latent_dim}")
+    v.require(latent == vc.latent_dim, "vae.latent_dim",
+              f"the given vae_params decode latents of size {latent}, the config has latent_dim={vc.latent_dim}")
     same = jax.tree.structure(want) == jax.tree.structure(vae_params) and all(
         a.shape == jnp.shape(b) for a, b in zip(jax.tree.leaves(want), jax.tree.leaves(vae_params)))
     v.require(same, "vae.widths", "the given vae_params have another architecture than cfg.vae (widths / hidden)")
@@ -275,7 +277,7 @@ def make_curriculum(cfg, domain, vae_params=None, verbose: bool = False) -> Curr
         action_dim, decode = domain.direct_writer()
         return TeacherCurriculum(cfg, decode, reference, jnp.zeros((1, action_dim)), num_slots, action_dim, regret_fn)
     if cfg.method in plr.METHODS:
-        latent_space = task_vae(cfg, reference, vae_params, verbose) if plr.needs_vae(cfg) else None
+        latent_space = task_vae(cfg, domain, vae_params, verbose) if plr.needs_vae(cfg) else None
         return plr.make_plr_curriculum(cfg, reference, num_slots, latent_space, regret_fn)
-    decode, latents = task_vae(cfg, reference, vae_params, verbose)
+    decode, latents = task_vae(cfg, domain, vae_params, verbose)
     return TeacherCurriculum(cfg, decode, reference, latents, num_slots, cfg.vae.latent_dim, regret_fn)

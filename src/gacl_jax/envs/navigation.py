@@ -187,6 +187,7 @@ class NavEnv:
     """The navigation environment (Brax-style pure `reset` / `step` over `State`, see base.py)."""
 
     action_size = 2
+    xml_path = str(ASSET)  # the MJCF the model is compiled from
 
     def __init__(self, config: NavEnvConfig | None = None, barn_config: barn.BarnConfig | None = None):
         self.config = config = NavEnvConfig() if config is None else config

@@ -163,6 +163,7 @@ class QuadrupedEnv:
     """`gj.envs.make("quadruped")`: pure reset/step over `State` (see `gacl_jax.envs.base`)."""
 
     action_size = 12
+    xml_path = str(ASSET)  # the MJCF the model is compiled from
 
     def __init__(self, config: QuadrupedEnvConfig | None = None, terrain_config: TerrainConfig | None = None):
         self.config = config if config is not None else QuadrupedEnvConfig()

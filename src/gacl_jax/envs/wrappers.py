@@ -13,8 +13,8 @@ Theirs as ours:
   TaskAdapter(env, apply_task, sample_tasks, ...)
                              a brax `PipelineEnv` as a gacl-jax env (envs/base.py) whose task sets
                              its physics through `apply_task(sys, task) -> sys` (a friction, a
-                             body mass, ...): a student env for make_train through a custom
-                             `domains.Domain` (methods base, manual, dr).
+                             body mass, ...): a student env for make_train through a hand-made
+                             `domains.Domain` without a codec (methods base, manual, dr).
 And `brax_trainer_compat()`, for brax's trainers on jax >= 0.10 (see there).
 
 Episode ends. Our envs end episodes themselves (termination and their own time limit) and
@@ -174,7 +174,7 @@ class PlaygroundState:
 
 
 class PlaygroundEnv:
-    """A gacl-jax MJX env (NavEnv, QuadrupedEnv, or a wrapper of one) with the interface of
+    """A gacl-jax MJX env (one with `xml_path`, mj_model and sys, or a wrapper of one) with the interface of
     MuJoCo Playground's `mjx_env.MjxEnv`; `reset(rng)` draws a task from `tasks` [N]. Episodes
     end and auto-reset as in our env (Playground's training wrappers reset on `done` too)."""
 
@@ -195,13 +195,12 @@ class PlaygroundEnv:
 
     @property
     def xml_path(self) -> str:
-        """The MJCF the model was compiled from (our envs then size and place its heightfields)."""
-        from gacl_jax.envs import navigation, quadruped
-
-        for module, cls in ((navigation, navigation.NavEnv), (quadruped, quadruped.QuadrupedEnv)):
-            if isinstance(self._base, cls):
-                return str(module.ASSET)
-        raise AttributeError(f"xml_path: unknown for {type(self._base).__name__}")
+        """The MJCF the model was compiled from: the base env's `xml_path` (our envs then size
+        and place its heightfields)."""
+        if not hasattr(self._base, "xml_path"):
+            raise AttributeError(f"xml_path: {type(self._base).__name__} has no xml_path (the MJCF its model "
+                                 "is compiled from)")
+        return str(self._base.xml_path)
 
     @property
     def _base(self):

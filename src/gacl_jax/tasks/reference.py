@@ -4,9 +4,10 @@ Navigation: `load_reference(path)` reads an .npz in the format of
 shared/data/barn/README.md (key `grids` [n, 30, 30] uint8, 1 = obstacle; optional `paths`
 [n, K, 2] (row, col) cells padded with -1 and `path_lengths` [n]); `generated_reference` is
 the default when the user has no data: maps from BARN's own generator (`barn.generate`).
-Loading validates everything outside jit and raises `TaskError` naming the problem. The
-quadruped's reference sets (floor + ceiling heightmaps) belong in this module too.
-`check_reference(cfg, tasks)` validates a reference set given in memory (a task pytree).
+`load_terrain_reference(path)` reads the quadruped's (floor + ceiling heightmaps). Loading
+validates everything outside jit and raises `TaskError` naming the problem. A reference set
+given in memory is checked by its domain (`gacl_jax.domains.check_reference`), which starts
+from `check_batch` and `check_numbers` here.
 """
 from __future__ import annotations
 
@@ -28,37 +29,24 @@ def generated_reference(key: jax.Array, n: int, config: barn.BarnConfig = barn.B
     return barn.generate(key, n, config)
 
 
-def check_reference(cfg, tasks):
-    """Validate a reference set given in memory for `cfg` (a `Config`) outside jit; returns it.
-
-    nav: a `NavTask` [n], n >= 1, whose grids pass `barn.check_grids` and can all be crossed by
-    a robot of `cfg.barn.robot_radius_cells`; quadruped: a `TerrainTask` [n], n >= 1, whose
-    heightmaps pass `terrain.check_heightmaps` for `cfg.terrain`. Both: finite start [n, 3] and
-    goal [n, 2]; nav paths [n, MAX_PATH, 2] with path_length [n] in [1, MAX_PATH]. Raises
-    `TaskError` naming the field ("reference.<field>") and the problem.
-    """
-    from gacl_jax.tasks import terrain
-
-    kind, maps = (barn.NavTask, ("grid",)) if cfg.env == "nav" else (terrain.TerrainTask, ("floor", "ceiling"))
+def check_batch(tasks, kind: type, maps: tuple[str, ...], env: str) -> dict[str, np.ndarray]:
+    """The first checks of a reference set given in memory (a domain's `check_reference` goes
+    on from here): `tasks` is a `kind` batch whose `maps` fields are [n, H, W] with n >= 1.
+    Returns every field as a numpy array; TaskError naming the field otherwise."""
     if not isinstance(tasks, kind):
-        raise v.TaskError(f"reference: expected a {kind.__name__} batch for env {cfg.env!r}, got {type(tasks).__name__}")
+        raise v.TaskError(f"reference: expected a {kind.__name__} batch for env {env!r}, got {type(tasks).__name__}")
     arrays = {name: np.asarray(value) for name, value in vars(tasks).items()}
     for name in maps:
         if arrays[name].ndim != 3:
             raise v.TaskError(f"reference.{name}: expected shape [n, H, W] (a batch of tasks), got {arrays[name].shape}")
-    n = arrays[maps[0]].shape[0]
-    if n == 0:
+    if arrays[maps[0]].shape[0] == 0:
         raise v.TaskError("reference: holds no tasks (n = 0)")
-    try:
-        if cfg.env == "nav":
-            barn.check_grids(arrays["grid"], require_solvable=True, robot_radius=cfg.barn.robot_radius_cells)
-        else:
-            terrain.check_heightmaps(arrays["floor"], arrays["ceiling"], cfg.terrain)
-    except v.TaskError as e:
-        raise v.TaskError(f"reference: {e}") from e
-    shapes = {"start": (n, 3), "goal": (n, 2)}
-    if cfg.env == "nav":
-        shapes.update(path=(n, barn.MAX_PATH, 2), path_length=(n,))
+    return arrays
+
+
+def check_numbers(arrays: dict[str, np.ndarray], shapes: dict[str, tuple]) -> None:
+    """TaskError naming "reference.<field>" unless each field of `shapes` has exactly that shape
+    and holds finite numbers."""
     for name, shape in shapes.items():
         a = arrays[name]
         if a.shape != shape:
@@ -66,13 +54,6 @@ def check_reference(cfg, tasks):
         if not np.issubdtype(a.dtype, np.number) or not np.isfinite(a).all():
             raise v.TaskError(f"reference.{name}: must be finite numbers, got dtype {a.dtype}"
                               + (f" with {int((~np.isfinite(a)).sum())} non-finite values" if a.dtype.kind == "f" else ""))
-    if cfg.env == "nav":
-        lengths = arrays["path_length"]
-        bad = np.flatnonzero((lengths < 1) | (lengths > barn.MAX_PATH))
-        if bad.size:
-            raise v.TaskError(f"reference.path_length: must be in [1, {barn.MAX_PATH}], got {lengths[bad[0]]} "
-                              f"at index {int(bad[0])} ({bad.size} tasks out of range)")
-    return tasks
 
 
 def _read_npz(path: pathlib.Path) -> dict[str, np.ndarray]:

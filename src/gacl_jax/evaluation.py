@@ -1,14 +1,13 @@
 """Held-out evaluation with the paper's metrics.
 
 `evaluate(cfg, state, key)` runs one episode per held-out task with the student's mean action
-and the full time limit, and reports the env's episode metrics (navigation: success, progress,
-length of successful episodes, return, speed; quadruped: success, distance, footstep
-efficiency, return) per seed, with their mean and standard deviation over seeds.
+and the full time limit, and reports the env's episode metrics per seed (every field of the
+env's `State.metrics`, plus steps_success, the mean length of the successful episodes, and
+finished), with their mean, standard deviation, interquartile mean and 95 % interval over seeds.
+Tables list the domain's `DomainSpec.metrics` first.
 """
 from __future__ import annotations
 
-import sys
-import types
 from typing import Any
 
 import jax
@@ -21,10 +20,6 @@ from gacl_jax.config import Config
 from gacl_jax.validation import ConfigError
 
 DEFAULT_NUM_TASKS = 1000
-# The paper's metrics of each env, in its tables' order; a report's other fields come after them
-# (README.md, "Reading the results", says what each one is).
-PAPER_METRICS = {"nav": ("success", "collision", "timeout", "progress", "steps_success", "speed"),
-                 "quadruped": ("success", "distance", "footstep_efficiency", "return")}
 
 
 def held_out_tasks(cfg: Config, num_tasks: int = DEFAULT_NUM_TASKS, reference: Any = None,
@@ -34,8 +29,9 @@ def held_out_tasks(cfg: Config, num_tasks: int = DEFAULT_NUM_TASKS, reference: A
     [0, 1]): all tasks at that terrain difficulty level instead of levels drawn from U(0, 1); the
     same seed gives the same terrain features at every level, only their amplitudes differ."""
     if level is not None:
-        if cfg.env != "quadruped":
-            raise ConfigError(f"level: difficulty levels belong to the quadruped's terrain generator, not to {cfg.env!r}")
+        if not domains.get(cfg.env).has_levels:
+            raise ConfigError(f"level: difficulty levels belong to the quadruped's terrain generator (a domain "
+                              f"with DomainSpec.has_levels), not to {cfg.env!r}")
         if not 0.0 <= float(level) <= 1.0:
             raise ConfigError(f"level: must be in [0, 1], got {level}")
     return _held_out(domains.make(cfg, reference), num_tasks, level)
@@ -47,23 +43,21 @@ def _held_out(domain: domains.Domain, num_tasks: int, level: float | None = None
         tasks = domain.env.sample_target_tasks(key, num_tasks)
     else:
         tasks = domain.env.sample_target_tasks(key, num_tasks, level=level)
-    keep = ~_appears_in(tasks, domain.reference)
+    keep = ~_appears_in(domain.codec, tasks, domain.reference)
     if keep.all():
         return tasks
     return jax.tree.map(lambda x: x[np.flatnonzero(keep)], tasks)
 
 
-def _appears_in(tasks: Any, reference: Any) -> np.ndarray:
-    """bool [n]: task i equals (in every map cell) some reference task."""
-    a = _task_bytes(tasks)
-    b = set(_task_bytes(reference))
+def _appears_in(codec, tasks: Any, reference: Any) -> np.ndarray:
+    """bool [n]: task i's image (`codec.to_image`: its map) equals some reference task's."""
+    a = _image_bytes(codec, tasks)
+    b = set(_image_bytes(codec, reference))
     return np.array([x in b for x in a], bool)
 
 
-def _task_bytes(tasks: Any) -> list[bytes]:
-    leaf = tasks.grid if hasattr(tasks, "grid") else np.concatenate(
-        [np.asarray(tasks.floor).reshape(len(tasks.floor), -1), np.asarray(tasks.ceiling).reshape(len(tasks.ceiling), -1)], 1)
-    arr = np.asarray(leaf)
+def _image_bytes(codec, tasks: Any) -> list[bytes]:
+    arr = np.asarray(codec.to_image(tasks))
     return [row.tobytes() for row in arr.reshape(arr.shape[0], -1)]
 
 
@@ -191,11 +185,13 @@ def evaluate_controller(cfg: Config, name: str, key: jax.Array, tasks: Any = Non
     straight_line, path_follower) on `tasks` (default: `held_out_tasks`); a `report` of one
     "seed"."""
     from gacl_jax import controllers
+    from gacl_jax.controllers import CONTROLLERS
     from gacl_jax.train import raw_key
 
-    if cfg.env != "nav":
-        raise ConfigError(f"controllers exist for the navigation env only, got env={cfg.env!r}")
     domain = domains.make(cfg, reference)
+    if name not in domains.get(cfg.env).controllers:
+        raise ConfigError(f"controller: {name!r} does not drive env {cfg.env!r} (its controllers: "
+                          f"{domains.get(cfg.env).controllers or 'none'}; the navigation env has {CONTROLLERS})")
     if tasks is None:
         tasks = _held_out(domain, num_tasks)
     act = controllers.make(name, domain.env)
@@ -219,11 +215,11 @@ def report(per_seed: dict, num_tasks: int, resamples: int = 2000) -> dict:
     return out
 
 
-def format_report(report: dict, env: str, seeds: int) -> str:
-    """`report` (of `seeds` seeds) as an aligned text table, one metric a line: the paper's
-    metrics of `env` (PAPER_METRICS) first, then the report's other fields; the mean over seeds
+def format_report(report: dict, metrics: tuple[str, ...], seeds: int) -> str:
+    """`report` (of `seeds` seeds) as an aligned text table, one metric a line: `metrics` (a
+    domain's `DomainSpec.metrics`) first, then the report's other fields; the mean over seeds
     with `± std`, or the value alone for one seed."""
-    first = [m for m in PAPER_METRICS[env] if m in report["mean"]]
+    first = [m for m in metrics if m in report["mean"]]
     rest = sorted(m for m in report["mean"] if m not in first)
     width = max(map(len, first + rest))
 
@@ -239,15 +235,3 @@ def _interquartile_mean(x: np.ndarray) -> float:
     x = np.sort(x)
     cut = int(0.25 * len(x))
     return x[cut:len(x) - cut].mean()
-
-
-class _CallableModule(types.ModuleType):
-    """`gacl_jax.evaluate` names both this module and its `evaluate` function (DESIGN.md's public
-    API): once the module is imported, Python binds the package attribute to the module, so the
-    module itself must call like the function for `gj.evaluate(cfg, state, key)` to keep working."""
-
-    def __call__(self, *args, **kwargs):
-        return evaluate(*args, **kwargs)
-
-
-sys.modules[__name__].__class__ = _CallableModule
