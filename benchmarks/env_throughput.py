@@ -244,4 +244,5 @@ def main(argv=None) -> list[dict]:
 
 
 if __name__ == "__main__":
+    cli.set_xla_defaults()
     main()

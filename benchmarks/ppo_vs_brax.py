@@ -167,4 +167,5 @@ def main(argv=None) -> dict:
 
 
 if __name__ == "__main__":
+    cli.set_xla_defaults()
     main()

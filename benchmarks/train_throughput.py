@@ -167,4 +167,5 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
+    cli.set_xla_defaults()
     sys.exit(main())

@@ -191,4 +191,5 @@ def _seconds(minutes):
 
 
 if __name__ == "__main__":
+    cli.set_xla_defaults()
     sys.exit(main())

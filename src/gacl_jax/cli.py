@@ -1,21 +1,47 @@
-"""What the command-line scripts (experiments/*.py, benchmarks/*.py) share: the library's errors
-as one line, and argparse types that check numbers while the arguments are parsed, before any
-work starts.
+"""What the command-line scripts (experiments/*.py, benchmarks/*.py) share: the library's XLA
+defaults, the library's errors as one line, and argparse types that check numbers while the
+arguments are parsed, before any work starts.
 
     @cli.entry_point
     def main(argv=None) -> int: ...
 
     p.add_argument("--seeds", type=cli.positive_int, default=1)
+
+    if __name__ == "__main__":
+        cli.set_xla_defaults()
+        sys.exit(main())
 """
 from __future__ import annotations
 
 import argparse
 import functools
+import importlib.metadata
 import inspect
 import math
+import os
 import pathlib
 
 from gacl_jax.validation import GaclError
+
+# XLA's GPU fusion autotuner (on by default) compiles the batched LiDAR reduction of the nav env
+# for minutes at >= 1024 envs (benchmarks/RESULTS.md), so the scripts turn it off. Only for the
+# jaxlib versions known to have the flag: an unknown flag in XLA_FLAGS is a fatal error.
+FUSION_AUTOTUNER = "--xla_gpu_experimental_enable_fusion_autotuner"
+
+
+def set_xla_defaults() -> None:
+    """Add `FUSION_AUTOTUNER=false` to $XLA_FLAGS, unless the user set that flag or
+    GACL_JAX_XLA_DEFAULTS=0, or jaxlib is outside the versions known to have it. Scripts call it
+    before their first computation (jax reads XLA_FLAGS when its backend starts)."""
+    flags = os.environ.get("XLA_FLAGS", "")
+    if FUSION_AUTOTUNER in flags or os.environ.get("GACL_JAX_XLA_DEFAULTS") == "0":
+        return
+    try:
+        jaxlib = tuple(int(x) for x in importlib.metadata.version("jaxlib").split(".")[:2])
+    except (importlib.metadata.PackageNotFoundError, ValueError):
+        return
+    if (0, 10) <= jaxlib <= (0, 11):
+        os.environ["XLA_FLAGS"] = f"{flags} {FUSION_AUTOTUNER}=false".strip()
 
 
 def entry_point(main):

@@ -74,11 +74,10 @@ import pathlib
 
 import jax
 import jax.numpy as jnp
-import mujoco
 import numpy as np
-from mujoco import mjx
 
 from gacl_jax import validation as v
+from gacl_jax.envs._mujoco import mjx, mujoco
 from gacl_jax.envs import lidar
 from gacl_jax.envs.base import State, check_step_input, check_task_fields, render_poses
 from gacl_jax.tasks import barn
