@@ -37,7 +37,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import gacl_jax as gj
-from gacl_jax import cli
+from gacl_jax import cli, domains
 from gacl_jax.tasks import barn, vae
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
@@ -95,13 +95,14 @@ def ks_distance(a, b):
 
 def evaluate(cfg, params, train, held, reference, ref_d_nav, prior: int, key) -> dict:
     """The quality numbers of one trained VAE (see the module doc)."""
-    recon = np.asarray(vae.reconstruct(cfg, params, barn.make_tasks(jnp.asarray(held))))
-    recon_train = np.asarray(vae.reconstruct(cfg, params, barn.make_tasks(jnp.asarray(train[:len(held)]))))
+    space = (vae.training_config(cfg), domains.make_codec(cfg))
+    recon = np.asarray(vae.reconstruct(*space, params, barn.make_tasks(jnp.asarray(held))))
+    recon_train = np.asarray(vae.reconstruct(*space, params, barn.make_tasks(jnp.asarray(train[:len(held)]))))
     by_threshold = [iou(recon, held, t) for t in THRESHOLDS]
     best = int(np.argmax(by_threshold))
     z_key, draw_key = jax.random.split(key)
     z = jax.random.normal(z_key, (prior, cfg.vae.latent_dim))
-    tasks, stats = vae.decode(cfg, params, z, reference=reference, key=draw_key)
+    tasks, stats = vae.decode(*space, params, z, reference=reference, key=draw_key)
     grids = np.asarray(tasks.grid)
     d_nav = np.asarray(jax.vmap(barn.difficulty)(tasks.grid)["D_nav"])
     return {
@@ -119,7 +120,8 @@ def evaluate(cfg, params, train, held, reference, ref_d_nav, prior: int, key) ->
 def run_setting(base: gj.Config, overrides: dict, train, held, reference, ref_d_nav, args) -> dict:
     cfg = base.override(overrides)
     t0 = time.perf_counter()
-    params, curve = vae.train_vae(cfg, reference, jax.random.key(args.seed), return_curve=True)
+    vc, codec = vae.training_config(cfg), domains.make_codec(cfg)
+    params, curve = vae.train_vae(vc, codec, reference, jax.random.key(args.seed), return_curve=True)
     jax.block_until_ready(params)
     seconds = time.perf_counter() - t0
     tail = max(1, cfg.vae.steps // 10)
@@ -176,4 +178,5 @@ def main(argv=None) -> list[dict]:
 
 
 if __name__ == "__main__":
+    cli.set_xla_defaults()
     main()
