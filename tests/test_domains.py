@@ -74,7 +74,7 @@ def test_the_vae_compiles_once_whatever_the_other_sections_say():
     """The VAE's jitted functions are keyed on its own section and the codec: a run that
     changes the student's learning rate (or the method, where the data stays the same) reuses
     every program; a change of vae.* compiles anew."""
-    cfg = toy_config("gacl")
+    cfg = toy_config("gacl").override({"vae.steps": 2, "vae.log_every": 2, "vae.kl_warmup_steps": 1})
     reference = domains.make(cfg).reference
     jitted = (vae.init_params, vae._jit_step, vae._encode, vae._decode)
 

@@ -288,8 +288,9 @@ def test_task_adapter_input_errors():
 
 
 def test_make_train_takes_a_custom_domain_only_for_its_methods():
-    """A custom domain trains with base, manual and dr (test_sweep.py trains one); the methods
-    that decode or write nav / quadruped tasks are refused before anything is built."""
+    """A hand-made domain without a codec trains with base, manual and dr (test_sweep.py trains
+    one); the methods that decode or write tasks through a codec are refused before anything is
+    built."""
     env = ie.adapter()
     cfg = gj.Config.preset("nav", "tiny", method="gacl")
     domain = domains.Domain(cfg, env, env.sample_target_tasks(jax.random.PRNGKey(0), 4), lambda t: t.mass)

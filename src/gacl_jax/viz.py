@@ -62,6 +62,8 @@ def snapshot_figure(snapshots: Sequence[tuple[str, dict]], path, draw_task: Call
     """Tasks the teacher wrote at several points of training, one panel each: snapshots =
     [(label, task fields {name: [k, ...]})], the first task of each drawn by a domain's
     `DomainSpec.draw_task(fig, (rows, cols, index), task) -> axes`."""
+    if draw_task is None:
+        raise ValueError("snapshot_figure: this domain draws no tasks (its DomainSpec has no draw_task)")
     n = len(snapshots)
     fig = plt.figure(figsize=(3.2 * n, 3.4))
     for i, (label, task) in enumerate(snapshots):

@@ -174,14 +174,13 @@ def check_reference(cfg, tasks: Any) -> Any:
 class Domain:
     """A domain bound to a config and a reference set. env: the Env; reference: tasks [N];
     difficulty(tasks [S]) -> [S]; codec: the `TaskCodec` (None for a hand-made Domain, which
-    trains with CODECLESS_METHODS only); metrics: the metric names tables report."""
+    trains with CODECLESS_METHODS only)."""
 
     cfg: Any
     env: Any
     reference: Any
     difficulty: Callable[[Any], jax.Array]
     codec: TaskCodec | None = None
-    metrics: tuple[str, ...] = ("success", "return")
 
     def difficulty_metrics(self, tasks: Any, grounded: jax.Array) -> dict:
         """Mean difficulty of the tasks that ran, overall and split into teacher and grounded."""
@@ -209,8 +208,7 @@ def make(cfg, reference: Any = None) -> Domain:
         reference = spec.default_reference(cfg, jax.random.PRNGKey(REFERENCE_SEED), cfg.reference_size)
     else:
         reference = spec.check_reference(cfg, reference)
-    return Domain(cfg, spec.make_env(cfg), reference, lambda tasks: spec.difficulty(cfg, tasks), spec.codec(cfg),
-                  spec.metrics)
+    return Domain(cfg, spec.make_env(cfg), reference, lambda tasks: spec.difficulty(cfg, tasks), spec.codec(cfg))
 
 
 def check_custom(cfg, domain: Domain, reference: Any = None) -> None:
