@@ -1,21 +1,34 @@
 #!/usr/bin/env bash
-# One device call of experiments/protocol.py: train (or resume, on a warm machine) one run for at
-# most ~7 minutes, evaluate it once finished, and bring back what the tables and the kept
-# policies need. Run from the repo root with the wheels in .whl and the real BARN maps in .barn
+# Device calls of experiments/protocol.py: train (or resume) one or more runs, one after another,
+# each for at most PROTOCOL_MINUTES of training, evaluate each once finished, and bring back one
+# archive per run. Run from the repo root with the wheels in .whl and the real BARN maps in .barn
 # (cp ../shared/data/barn/barn_train.npz .barn/; both git-ignored, both carried):
-#   bash benchmarks/protocol_call.sh nav barn250 student gacl
-# PROTOCOL_MINUTES (default 6.5) bounds the training of the call; PROTOCOL_SEEDS overrides the seeds.
-# What comes back in $OUT: <env>_<reference>_<budget>_<method>_{config.json,metrics.csv,evaluation.json,log}
-# and, once finished, ..._kept_{config.json,policy.npz}; they belong under benchmarks/data/protocol/ (the run's
-# folder there) and benchmarks/data/policies/<env>-<reference>-<budget>-<method>/ (the kept students).
+#   bash benchmarks/protocol_call.sh nav/barn250/student/clutr [nav/barn50/student/base ...]
+# PROTOCOL_MINUTES (default 6.5) bounds each run's training; PROTOCOL_SEEDS overrides the seeds;
+# PROTOCOL_SMOKE=1 runs the tiny preset (a check of the call on a CPU, no result).
+# What comes back in $OUT, per run: <env>_<reference>_<budget>_<method>.log and .tar.gz; unpack
+# the archive in the repo root (tar xzf NAME.tar.gz): a finished run's config.json, metrics.csv,
+# evaluation.json and log go to benchmarks/data/protocol/<run>/ and its kept students to
+# benchmarks/data/policies/<env>-<reference>-<budget>-<method>/; an unfinished run comes back
+# whole under runs/protocol/<run>/ (its checkpoint), to carry into the next call, which resumes it.
 set -u
 . benchmarks/device_prelude.sh || exit 1
-env=$1 reference=$2 budget=$3 method=$4
-name=${env}_${reference}_${budget}_${method}
-folder=runs/protocol/$env/$reference/$budget/$method
-stage $name 540 python3 experiments/protocol.py --results runs/protocol run --env $env --reference $reference \
-  --budget $budget --method $method --maps .barn/barn_train.npz --time-limit ${PROTOCOL_MINUTES:-6.5} \
-  ${PROTOCOL_SEEDS:+--seeds $PROTOCOL_SEEDS}
-for f in config.json metrics.csv evaluation.json; do [ -f $folder/$f ] && cp $folder/$f "$OUT/${name}_$f"; done
-for f in config.json policy.npz; do [ -f $folder/kept/$f ] && cp $folder/kept/$f "$OUT/${name}_kept_$f"; done
+for run in "$@"; do
+  IFS=/ read -r env reference budget method <<< "$run"
+  name=${env}_${reference}_${budget}_${method}
+  folder=runs/protocol/$run
+  stage $name 560 python3 experiments/protocol.py --results runs/protocol run --env $env --reference $reference \
+    --budget $budget --method $method --maps .barn/barn_train.npz --time-limit ${PROTOCOL_MINUTES:-6.5} \
+    ${PROTOCOL_SEEDS:+--seeds $PROTOCOL_SEEDS} ${PROTOCOL_SMOKE:+--smoke}
+  if [ -f $folder/evaluation.json ]; then
+    data=benchmarks/data/protocol/$run policies=benchmarks/data/policies/$env-$reference-$budget-$method
+    mkdir -p $data $policies
+    for f in config.json metrics.csv evaluation.json; do cp $folder/$f $data/; done
+    cp "$OUT/$name.log" $data/train.log
+    cp $folder/kept/config.json $folder/kept/policy.npz $policies/
+    tar czf "$OUT/$name.tar.gz" $data $policies
+  else
+    tar czf "$OUT/$name.tar.gz" $folder
+  fi
+done
 ls -la "$OUT"
