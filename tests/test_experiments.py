@@ -113,20 +113,31 @@ def kept_run(base_run, tmp_path_factory):
     return out, result, kept
 
 
-def test_a_kept_policy_is_the_students_without_their_optimiser(kept_run, tmp_path):
-    """export_policy keeps the chosen seeds' students small; load_policy and load_agents read the
-    kept folder as they read the run."""
+def test_a_kept_policy_is_what_the_students_act_with(kept_run, tmp_path):
+    """export_policy keeps the chosen seeds' actors and observation statistics, exactly, and
+    leaves out the critic and the optimiser; load_policy and load_agents read the kept folder as
+    they read the run, and the kept policy acts as the run's."""
     out, result, kept = kept_run
     assert sorted(p.name for p in kept.iterdir()) == [experiment.CONFIG_FILE, experiment.POLICY_FILE]
     cfg, agents = experiment.load_agents(kept)
     trained = result["state"].student
-    for name in ("params", "obs_stats", "return_stats"):
-        for a, b in zip(jax.tree.leaves(getattr(agents, name)), jax.tree.leaves(getattr(trained, name))):
-            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    kept_names, critic_names = set(), set()
+    for part in ("params", "obs_stats"):
+        pairs = zip(jax.tree_util.tree_flatten_with_path(getattr(agents, part))[0], jax.tree.leaves(getattr(trained, part)))
+        for (path, a), b in pairs:
+            name = jax.tree_util.keystr(path)
+            if "critic_" in name:
+                critic_names.add(name)
+            else:
+                kept_names.add(name)
+                np.testing.assert_array_equal(np.asarray(a), np.asarray(b)[:1])
+    assert critic_names and any("actor_" in n for n in kept_names)
+    with np.load(kept / experiment.POLICY_FILE) as f:
+        assert not any("critic_" in n for n in f.files)  # left out of the file
     obs = jax.random.normal(jax.random.PRNGKey(0), (5, domains.make_env(cfg).observation_size))
     np.testing.assert_array_equal(gj.load_policy(kept)(obs), gj.load_policy(out)(obs))
-    assert (kept / experiment.POLICY_FILE).stat().st_size < 0.6 * sum(
-        np.asarray(x).nbytes for x in jax.tree.leaves(trained))  # no optimiser moments
+    params = sum(np.asarray(x).nbytes for x in jax.tree.leaves(trained.params)) / len(jax.tree.leaves(trained.params)[0])
+    assert (kept / experiment.POLICY_FILE).stat().st_size < 0.75 * params  # seed 0's actor, no critic
     with pytest.raises(SystemExit, match="seeds: must be distinct seed indices in"):
         scripts.load("export_policies").main([str(out), str(tmp_path / "bad"), "--seeds", "3"])
 

@@ -659,15 +659,23 @@ def load_agents(out_dir: str | pathlib.Path) -> tuple[Config, Any]:
     return cfg, agents
 
 
-_KEPT = ("params", "obs_stats", "return_stats")  # what a kept policy holds of each student's AgentState
+_KEPT = ("params", "obs_stats")  # the parts of each student's AgentState that a kept policy holds
+
+
+def _is_critic(leaf_name: str) -> bool:
+    """Whether a leaf (a `keystr` path under _KEPT) belongs to the critic (networks.ActorCritic's
+    critic_* layers), which a kept policy leaves out."""
+    return "['critic_" in leaf_name
 
 
 def export_policy(out_dir: str | pathlib.Path, dest: str | pathlib.Path, seeds=(0, 1, 2)) -> pathlib.Path:
     """Keep the final students of `seeds` of the run in `out_dir` as a small folder that
     `load_policy` / `load_agents` and experiments/evaluate.py read like a run: `dest`/config.json
     (the run's, with `seeds` = how many are kept and `kept_seeds` = which) and `dest`/policy.npz
-    (their parameters and observation statistics, float32, without the optimiser state that a
-    checkpoint also holds). Returns `dest`."""
+    (what acting needs: the actor's parameters, with any shared torso, and the observation
+    statistics, float32; not the critic, its value-target statistics or the optimiser state, which
+    only training reads: half the size of the parameters, so that kept students fit the device's
+    carried tree). Returns `dest`."""
     out, dest = pathlib.Path(out_dir), pathlib.Path(dest)
     record = load_run_config(out)
     _, agents = load_agents(out)
@@ -677,7 +685,8 @@ def export_policy(out_dir: str | pathlib.Path, dest: str | pathlib.Path, seeds=(
             f"must be distinct seed indices in [0, {count}), got {seeds}")
     require(record.get("sweep") is None, "seeds", "a sweep's runs are not kept by export_policy (one value per folder)")
     chosen = jax.tree.map(lambda x: np.asarray(x)[seeds], {k: getattr(agents, k) for k in _KEPT})
-    arrays = {jax.tree_util.keystr(path): leaf for path, leaf in jax.tree_util.tree_flatten_with_path(chosen)[0]}
+    arrays = {name: leaf for path, leaf in jax.tree_util.tree_flatten_with_path(chosen)[0]
+              if not _is_critic(name := jax.tree_util.keystr(path))}
     dest.mkdir(parents=True, exist_ok=True)
     buffer = io.BytesIO()
     np.savez_compressed(buffer, **arrays)
@@ -700,6 +709,9 @@ def _read_kept_policy(path: pathlib.Path, template):
     filled = []
     for key_path, leaf in leaves:
         name = jax.tree_util.keystr(key_path)
+        if _is_critic(name) and name not in arrays:
+            filled.append(leaf)  # not kept: the template's initial critic (acting never reads it)
+            continue
         if name not in arrays or arrays[name].shape != leaf.shape:
             found = arrays[name].shape if name in arrays else "nothing"
             raise RunFolderError(f"{path}: {name} should be {tuple(leaf.shape)} for the config beside it, found {found}")
