@@ -30,7 +30,8 @@ it is finished evaluates it on every test set (`evaluation.json`) and keeps the 
 seeds 0-2 in `kept/` (`gacl_jax.experiment.export_policy`: config.json and policy.npz, which
 `gj.load_policy` and experiments/evaluate.py read). `tables` writes `tables.md` (Table I: main methods, Table II: ablations, Table III:
 other curricula; success mean +- std [95 % bootstrap interval] and IQM per test set; student and
-total env steps per row) from every evaluated run under --results.
+total env steps per row; the difference from Base RL with its interval) and the same as a figure,
+`tables.png`, from every evaluated run under --results.
 """
 from __future__ import annotations
 
@@ -181,14 +182,65 @@ def _cell(report: dict, metric: str = "success") -> str:
     return f"{report['mean'][metric]:.3f} ± {report['std'][metric]:.3f} [{lo:.3f}, {hi:.3f}] IQM {report['iqm'][metric]:.3f}"
 
 
+def difference_interval(x, y, resamples: int = 2000) -> tuple[float, float, float]:
+    """mean(x) - mean(y) of two independent samples of per-seed scores, with its 95 % percentile
+    bootstrap interval (seeds resampled within each sample)."""
+    rng = np.random.default_rng(0)
+    x, y = np.asarray(x, np.float64), np.asarray(y, np.float64)
+    diffs = (x[rng.integers(0, len(x), (resamples, len(x)))].mean(1)
+             - y[rng.integers(0, len(y), (resamples, len(y)))].mean(1))
+    return float(x.mean() - y.mean()), float(np.percentile(diffs, 2.5)), float(np.percentile(diffs, 97.5))
+
+
+def _difference_cell(report: dict, base: dict | None) -> str:
+    if base is None or report is base:
+        return ""
+    d, lo, hi = difference_interval(report["per_seed"]["success"], base["per_seed"]["success"])
+    return f"{100 * d:+.1f} [{100 * lo:+.1f}, {100 * hi:+.1f}]"
+
+
+def figure(panels: list, path: pathlib.Path) -> None:
+    """One row per (env, T_real), one column per test set: each row's methods' success per seed
+    (dots) with the mean and its 95 % bootstrap interval (bar)."""
+    from gacl_jax import viz  # noqa: F401  (selects matplotlib's Agg backend)
+    import matplotlib.pyplot as plt
+
+    columns = max(len(rows[0][3]) for _, rows in panels)
+    fig, axes = plt.subplots(len(panels), columns, figsize=(3.2 * columns, 0.45 * max(len(r) for _, r in panels) * len(panels) + 1.2 * len(panels)),
+                             squeeze=False)
+    for (title, rows), row_axes in zip(panels, axes):
+        for ax, name in zip(row_axes, rows[0][3]):
+            for i, (label, _, _, reports) in enumerate(rows):
+                if name not in reports:
+                    continue
+                r = reports[name]
+                lo, hi = r["ci95"]["success"]
+                ax.plot(r["per_seed"]["success"], [i] * len(r["per_seed"]["success"]), "o", ms=3, alpha=0.5, color="grey")
+                ax.errorbar(r["mean"]["success"], i, xerr=[[r["mean"]["success"] - lo], [hi - r["mean"]["success"]]],
+                            fmt="s", color="C3" if label.startswith("gacl") else "C0", capsize=3)
+            ax.set_yticks(range(len(rows)), [label for label, *_ in rows])
+            ax.invert_yaxis()
+            ax.set_title(f"{title}\n{name}", fontsize=9)
+            ax.set_xlabel("success")
+            ax.grid(axis="x", alpha=0.3)
+        for ax in row_axes[len(rows[0][3]):]:
+            ax.axis("off")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
 def tables(args) -> int:
     from gacl_jax.experiment import read_metrics
 
     results = pathlib.Path(args.results)
     lines = ["# The protocol's results (experiments/protocol.py)", "",
              "Success on each test set: mean ± std over seeds [95 % bootstrap interval of the mean] and the",
-             "interquartile mean. Student / total env steps are per seed.", ""]
+             "interquartile mean. Student / total env steps are per seed. 'vs base': the difference of",
+             "mean success from Base RL at equal student env steps on each test set, in points, with its",
+             "95 % bootstrap interval. The same in a figure: tables.png.", ""]
     found = 0
+    panels = []
     for env in SIZES:
         for reference in REFERENCES[env]:
             for title, methods in (("Table I: main results", MAIN), ("Table II: ablations", ABLATIONS),
@@ -208,20 +260,29 @@ def tables(args) -> int:
                         label = method + (" (equal total steps)" if budget == "total" else "")
                         seeds = len(next(iter(record["reports"].values()))["per_seed"]["success"])
                         rows.append((label, seeds, steps, record["reports"]))
-                if not rows:
-                    continue
+                if not rows or (methods is not MAIN and {label for label, *_ in rows} <= {"gacl"}):
+                    continue  # nothing, or only Table I's gacl row again
                 found += len(rows)
+                panels.append((f"{env}, {reference}: {title.split(':')[0]}", rows))
                 names = list(rows[0][3])
+                base_folder = run_folder(results, env, reference, "student", "base")
+                base = {}
+                if (base_folder / "evaluation.json").is_file():
+                    base = json.loads((base_folder / "evaluation.json").read_text())["reports"]
                 lines += [f"## {env}, T_real = {reference}: {title}", "",
                           "| method | seeds | student / total env steps | "
-                          + " | ".join(f"success, {n}" for n in names) + " |",
-                          "| --- | --- | --- |" + " --- |" * len(names)]
+                          + " | ".join(f"success, {n}" for n in names) + " | "
+                          + " | ".join(f"vs base, {n}" for n in names) + " |",
+                          "| --- | --- | --- |" + " --- |" * (2 * len(names))]
                 lines += [f"| {label} | {seeds} | {steps} | " + " | ".join(_cell(r[n]) if n in r else "" for n in names)
-                          + " |" for label, seeds, steps, r in rows]
+                          + " | " + " | ".join(_difference_cell(r[n], None if label == "base" else base.get(n))
+                                               if n in r else "" for n in names) + " |"
+                          for label, seeds, steps, r in rows]
                 lines.append("")
     if not found:
         raise SystemExit(f"error: no evaluated run under {results} (run `protocol.py run` first)")
     (results / "tables.md").write_text("\n".join(lines))
+    figure(panels, results / "tables.png")
     print("\n".join(lines))
     return 0
 

@@ -126,6 +126,31 @@ def test_protocol_budgets_are_equal_student_or_equal_total_steps():
         assert vae.training_data(cfg) == "reference"  # the VAE knows T_real only
 
 
+@settings(max_examples=25, deadline=None)
+@given(st.lists(st.floats(0, 1), min_size=2, max_size=8), st.lists(st.floats(0, 1), min_size=2, max_size=8),
+       st.floats(-0.5, 0.5))
+def test_difference_interval_holds_the_difference_and_moves_with_a_shift(x, y, shift):
+    """The point estimate is the difference of means; the bootstrap interval lies within the
+    extremes any resample can reach, collapses for constant samples, and shifting x shifts all
+    three by the same amount."""
+    protocol = scripts.load("protocol")
+    d, lo, hi = protocol.difference_interval(x, y)
+    assert d == pytest.approx(np.mean(x) - np.mean(y), abs=1e-12)
+    assert min(x) - max(y) - 1e-12 <= lo <= hi <= max(x) - min(y) + 1e-12
+    if np.ptp(x) == 0 and np.ptp(y) == 0:
+        assert lo == pytest.approx(d) and hi == pytest.approx(d)
+    d2, lo2, hi2 = protocol.difference_interval(np.asarray(x) + shift, y)
+    assert (d2, lo2, hi2) == pytest.approx((d + shift, lo + shift, hi + shift), abs=1e-9)
+
+
+def test_difference_interval_excludes_zero_only_for_a_clear_gap():
+    protocol = scripts.load("protocol")
+    _, lo, hi = protocol.difference_interval([0.93, 0.95, 0.92, 0.94, 0.93], [0.86, 0.87, 0.85, 0.88, 0.87])
+    assert lo > 0.04 and hi < 0.09
+    _, lo, hi = protocol.difference_interval([0.80, 0.95, 0.70, 0.90, 0.85], [0.86, 0.87, 0.85, 0.88, 0.82])
+    assert lo < 0 < hi
+
+
 @pytest.mark.slow
 def test_protocol_smoke_run_evaluates_keeps_and_tabulates(tmp_path, barn_npz):
     """The whole protocol at the tiny preset: a limited T_real of 50 real maps, the three nav test
