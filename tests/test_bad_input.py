@@ -24,7 +24,7 @@ import gacl_jax as gj
 import scripts
 from gacl_jax import checkpoint, domains, experiment
 from gacl_jax.agents.ppo import PPOConfig
-from gacl_jax.curriculum.teacher import CurriculumConfig
+from gacl_jax.curriculum.settings import CurriculumConfig
 from gacl_jax.tasks import barn, reference, terrain, vae
 
 ConfigError, TaskError, CheckpointError = gj.ConfigError, gj.TaskError, checkpoint.CheckpointError

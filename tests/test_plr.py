@@ -16,10 +16,8 @@ from hypothesis import given, settings, strategies as st
 
 import gacl_jax as gj
 from gacl_jax import ConfigError
-from gacl_jax.curriculum import methods, plr
+from gacl_jax.curriculum import base, plr
 from gacl_jax.curriculum.regret import AgentScores
-from gacl_jax.curriculum.teacher import CurriculumConfig
-from gacl_jax.tasks.vae import VAEConfig
 from toy_env import PointTask
 
 L = 2  # latent size = goal size
@@ -34,10 +32,9 @@ def toy_decode(z, key):
     return PointTask(goal=z), {"repaired": none, "replaced": none}
 
 
-def toy_curriculum(method="plr", num_slots=4, **curriculum):
-    cfg = gj.Config(method=method, num_envs=num_slots, vae=VAEConfig(latent_dim=L),
-                    curriculum=CurriculumConfig(**curriculum))
-    return plr.PLRCurriculum(cfg, REFERENCE, REFERENCE_LATENTS, num_slots, decode=toy_decode)
+def toy_curriculum(method="plr", num_slots=4, **settings):
+    return plr.PLRCurriculum(plr.PLRSettings(**settings), REFERENCE, REFERENCE_LATENTS, num_slots, latent_bound=3.0,
+                             edits=method == "accel", decode=toy_decode)
 
 
 def toy_results(goals, key):
@@ -47,7 +44,7 @@ def toy_results(goals, key):
     n = goals.shape[0]
     scores = AgentScores(mean_return=goals[:, 0], max_return=goals[:, 0] + jax.random.normal(k_ret, (n,)),
                          first_value=jax.random.normal(k_val, (n,)), positive_value_loss=goals[:, 0])
-    return methods.Results(student=scores, antagonist=scores, student_return_norm=jnp.zeros(n))
+    return base.Results(student=scores, antagonist=scores, student_return_norm=jnp.zeros(n))
 
 
 def step_fn(curriculum):
@@ -61,9 +58,8 @@ def step_fn(curriculum):
 
 
 # One compiled step per curriculum shape, shared by the tests below.
-CURATED = toy_curriculum(plr_new_levels="reference", plr_capacity=6)          # dedup, robust
-UNCURATED = toy_curriculum(plr_new_levels="reference", plr_capacity=6, plr_deduplicate=False, plr_robust=False,
-                           plr_score="max_mc")
+CURATED = toy_curriculum(new_levels="reference", capacity=6)          # dedup, robust
+UNCURATED = toy_curriculum(new_levels="reference", capacity=6, deduplicate=False, robust=False, score="max_mc")
 STEP_CURATED, STEP_UNCURATED = step_fn(CURATED), step_fn(UNCURATED)
 
 
@@ -80,27 +76,42 @@ def run(curriculum, step, seed, num_steps):
 # ---- config --------------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("field, value", [("plr_capacity", 0), ("plr_replay_prob", 1.5), ("plr_min_fill", -0.1),
-                                          ("plr_temperature", 0.0), ("plr_staleness", 2.0), ("plr_score", "l1"),
-                                          ("plr_robust", 1), ("plr_deduplicate", "yes"), ("plr_new_levels", "dr"),
-                                          ("accel_edit_std", 0.0)])
+@pytest.mark.parametrize("field, value", [("capacity", 0), ("replay_prob", 1.5), ("min_fill", -0.1),
+                                          ("temperature", 0.0), ("staleness", 2.0), ("score", "l1"),
+                                          ("robust", 1), ("deduplicate", "yes"), ("new_levels", "dr"),
+                                          ("edit_std", 0.0)])
 def test_config_errors_name_the_field(field, value):
-    with pytest.raises(ConfigError, match=f"curriculum.{field}"):
-        CurriculumConfig(**{field: value})
+    with pytest.raises(ConfigError, match=f"curriculum.plr.{field}"):
+        plr.PLRSettings(**{field: value})
 
 
 def test_config_fields_read_from_strings_and_round_trip():
-    cfg = gj.Config.preset("nav", "tiny").override({"method": "accel", "curriculum.plr_robust": "false",
-                                                    "curriculum.plr_capacity": "64", "curriculum.plr_score": "max_mc"})
-    assert (cfg.curriculum.plr_robust, cfg.curriculum.plr_capacity) == (False, 64)
+    cfg = gj.Config.preset("nav", "tiny").override({"method": "accel", "curriculum.plr.robust": "false",
+                                                    "curriculum.plr.capacity": "64", "curriculum.plr.score": "max_mc"})
+    assert (cfg.curriculum.plr.robust, cfg.curriculum.plr.capacity, cfg.curriculum.plr.score) == (False, 64, "max_mc")
     assert gj.Config.from_dict(cfg.to_dict()) == cfg
+    with pytest.raises(ConfigError, match="curriculum.plr.capacity"):
+        cfg.override({"curriculum.plr.capacity": "0"})
+
+
+def test_settings_under_their_old_names_load_from_files_and_are_refused_as_overrides():
+    """config.json files written before the PLR settings moved into curriculum.plr still load;
+    an override under an old name is an error that names the new one."""
+    cfg = gj.Config.preset("nav", "tiny", **{"curriculum.plr.capacity": 64, "curriculum.plr.edit_std": 0.2})
+    old = cfg.to_dict()
+    settings = old["curriculum"].pop("plr")
+    old["curriculum"].update({("accel_edit_std" if k == "edit_std" else f"plr_{k}"): x for k, x in settings.items()})
+    assert gj.Config.from_dict(old) == cfg
+    with pytest.raises(ConfigError, match="curriculum.plr_capacity: moved to curriculum.plr.capacity"):
+        cfg.override({"curriculum.plr_capacity": 8})
+    with pytest.raises(ConfigError, match="plr_capacity: is given twice"):
+        gj.Config.from_dict({**old, "curriculum": {**old["curriculum"], "plr": {"capacity": 8}}})
 
 
 def test_curricula_without_a_decoder_are_refused():
-    cfg = gj.Config(method="accel", num_envs=4, vae=VAEConfig(latent_dim=L),
-                    curriculum=CurriculumConfig(plr_new_levels="reference"))
     with pytest.raises(ConfigError, match="needs the VAE decoder"):
-        plr.PLRCurriculum(cfg, REFERENCE, REFERENCE_LATENTS, 4)
+        plr.PLRCurriculum(plr.PLRSettings(new_levels="reference"), REFERENCE, REFERENCE_LATENTS, 4, latent_bound=3.0,
+                          edits=True)
 
 
 # ---- fingerprints and prioritisation ---------------------------------------------------------
@@ -249,7 +260,7 @@ def entries(buffer):
 @settings(max_examples=8, deadline=None)
 @given(seed=st.integers(0, 2 ** 20))
 def test_buffer_invariants_with_deduplication(seed):
-    capacity = CURATED.cfg.curriculum.plr_capacity
+    capacity = CURATED.settings.capacity
     for before, proposal, after, metrics in run(CURATED, STEP_CURATED, seed, 12):
         old, _ = entries(before.buffer)
         new, size = entries(after.buffer)
@@ -289,9 +300,8 @@ def test_one_high_regret_level_is_replayed_far_more_than_the_others():
     level 3 (rank 1) should take about (1 - rho) * 0.87 + its staleness share of the replays."""
     goals = REFERENCE.goal[:8]
     reference = PointTask(goal=goals)
-    cfg = gj.Config(method="plr", num_envs=8, vae=VAEConfig(latent_dim=L),
-                    curriculum=CurriculumConfig(plr_new_levels="reference", plr_capacity=8))
-    curriculum = plr.PLRCurriculum(cfg, reference, goals, 8)
+    curriculum = plr.PLRCurriculum(plr.PLRSettings(new_levels="reference", capacity=8), reference, goals, 8,
+                                   latent_bound=3.0)
 
     def step(state, key):
         k_prop, k_res, k_obs = jax.random.split(key, 3)
@@ -317,7 +327,7 @@ def test_one_high_regret_level_is_replayed_far_more_than_the_others():
 
 # ---- ACCEL's edits ---------------------------------------------------------------------------
 
-ACCEL = toy_curriculum("accel", num_slots=8, plr_capacity=16, plr_min_fill=0.25, accel_edit_std=0.05)
+ACCEL = toy_curriculum("accel", num_slots=8, capacity=16, min_fill=0.25, edit_std=0.05)
 STEP_ACCEL = step_fn(ACCEL)
 
 
@@ -338,7 +348,7 @@ def test_accel_children_are_small_edits_of_replayed_latents_and_plr_makes_none()
     assert children > 5
     # plr differs from accel only in its state (edits off): accel's compiled step, given plr's
     # state, never runs a child
-    plain = toy_curriculum("plr", num_slots=8, plr_capacity=16, plr_min_fill=0.25, accel_edit_std=0.05)
+    plain = toy_curriculum("plr", num_slots=8, capacity=16, min_fill=0.25, edit_std=0.05)
     state = plain.init(jax.random.key(0))
     assert bool(ACCEL.init(jax.random.key(0)).edits) and not bool(state.edits)
     for key in jax.random.split(jax.random.key(1), 6):
@@ -354,7 +364,7 @@ MAY_BE_NAN = ("student_return_norm_teacher", "student_return_norm_grounded", "de
 
 def _tiny_nav(method):
     return gj.Config.preset("nav", "tiny", reference_size=16, method=method,
-                            **{"curriculum.plr_capacity": 8})
+                            **{"curriculum.plr.capacity": 8})
 
 
 @pytest.fixture(scope="module")

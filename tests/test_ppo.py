@@ -199,6 +199,22 @@ def test_loss_matches_hand_computation(clip_value):
     assert float(terms["clip_frac"]) == pytest.approx(np.sum(m * (np.abs(ratio - 1) > 0.2)) / m.sum(), abs=1e-6)
 
 
+def test_coefficients_stand_in_for_the_configs_numbers_and_may_be_traced():
+    """A sweep passes clip_eps, vf_coef and ent_coef (with the other numeric fields) as a
+    Coefficients pytree of traced values; the PPOConfig stays as it was built."""
+    cfg = ppo.PPOConfig(**LOSS_CFG)
+    net, params, batch, new_value, entropy = loss_case()
+    assert ppo.Coefficients.of(cfg) == ppo.Coefficients(learning_rate=cfg.learning_rate, gamma=cfg.gamma,
+                                                         gae_lambda=cfg.gae_lambda, clip_eps=0.2, vf_coef=0.5,
+                                                         ent_coef=0.01, max_grad_norm=cfg.max_grad_norm)
+    traced = jax.jit(lambda c: ppo.ppo_loss(cfg, net, params, batch, coefficients=c)[0])
+    swept = ppo.Coefficients.of(cfg).replace(clip_eps=jnp.float32(0.3), vf_coef=jnp.float32(1.0),
+                                             ent_coef=jnp.float32(0.1))
+    _, _, expected = numpy_ppo_loss(batch, new_value, entropy, 0.3, 1.0, 0.1, cfg.clip_value)
+    assert float(traced(swept)) == pytest.approx(expected, rel=1e-4, abs=1e-5)
+    assert (cfg.clip_eps, cfg.vf_coef, cfg.ent_coef) == (0.2, 0.5, 0.01)
+
+
 def test_policy_mask_removes_samples_from_policy_loss_only():
     cfg = ppo.PPOConfig(**LOSS_CFG)
     net, params, batch, _, _ = loss_case(seed=1)

@@ -8,7 +8,7 @@ from hypothesis import given, settings, strategies as st
 from gacl_jax import ConfigError
 from gacl_jax.agents import ppo
 from gacl_jax.curriculum import regret
-from gacl_jax.curriculum.teacher import CurriculumConfig
+from gacl_jax.curriculum.settings import CurriculumConfig
 
 T, B = 9, 5
 SETTINGS = settings(max_examples=25, deadline=None)

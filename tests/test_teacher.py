@@ -15,7 +15,7 @@ from gacl_jax import ConfigError
 from gacl_jax.agents import ppo
 from gacl_jax.agents.ppo import PPOConfig
 from gacl_jax.curriculum import teacher as T
-from gacl_jax.curriculum.teacher import CurriculumConfig
+from gacl_jax.curriculum.settings import CurriculumConfig
 from gacl_jax.tasks.vae import VAEConfig
 
 L = 4  # latent size for every test here
@@ -201,7 +201,7 @@ def test_proposals_are_bounded_but_the_buffer_keeps_the_raw_sample():
     np.testing.assert_allclose(proposal.log_prob, log_prob, rtol=1e-5)
     np.testing.assert_allclose(proposal.value, 0.0, atol=1e-6)
     z = 5 * np.random.default_rng(0).normal(size=(64, L)).astype(np.float32)
-    np.testing.assert_array_equal(T.bound_latent(make_cfg(latent_bound=1.5), z), np.clip(z, -1.5, 1.5))
+    np.testing.assert_array_equal(T.bound_latent(1.5, z), np.clip(z, -1.5, 1.5))
     assert np.any(np.abs(z) > 1.5)
 
 
@@ -315,7 +315,7 @@ def test_reference_indices_and_where_grounded():
 
 
 ADAPTIVE = make_cfg(adaptive_epsilon=True, epsilon=0.25)
-_adapt = jax.jit(functools.partial(T.adapt_epsilon, ADAPTIVE))
+_adapt = jax.jit(functools.partial(T.adapt_epsilon, ADAPTIVE.curriculum))
 
 
 @settings(max_examples=20, deadline=None)
@@ -332,7 +332,7 @@ def test_adapt_epsilon_rule(eps, ref, teach):
     # no reference episode this step, a method that never grounds, the rule switched off
     assert float(_adapt(eps32, np.float32(np.nan), teach32)) == eps32
     assert float(_adapt(np.float32(0.0), ref32, teach32)) == 0.0
-    assert float(T.adapt_epsilon(SHARED, eps32, ref32, teach32)) == eps32
+    assert float(T.adapt_epsilon(SHARED.curriculum, eps32, ref32, teach32)) == eps32
 
 
 def test_gru_teacher_reads_every_history_entry():

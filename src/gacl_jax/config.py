@@ -14,7 +14,8 @@ from typing import Any
 
 from gacl_jax import validation as v
 from gacl_jax.agents.ppo import PPOConfig, check_batch
-from gacl_jax.curriculum.teacher import CurriculumConfig
+from gacl_jax.curriculum import registry
+from gacl_jax.curriculum.settings import CurriculumConfig
 from gacl_jax.envs.navigation import ACTUATOR_TIME_CONSTANT, NavEnvConfig
 from gacl_jax.envs.quadruped import QuadrupedEnvConfig
 from gacl_jax.envs.randomisation import PhysicsRandomisation
@@ -23,8 +24,7 @@ from gacl_jax.tasks.terrain import TerrainConfig
 from gacl_jax.tasks.vae import VAEConfig
 
 ENVS = ("nav", "quadruped")
-METHODS = ("gacl", "gacl_no_grounding", "gacl_no_task", "gacl_no_performance", "clutr", "paired", "base",
-           "manual", "dr", "plr", "accel", "gacl_plr")
+METHODS = registry.names()  # the built-in methods; `method` may be any registered one (curriculum/registry.py)
 PRESETS = ("tiny", "quick", "session", "paper")
 
 
@@ -60,7 +60,7 @@ class Config:
 
     def __post_init__(self):
         v.one_of("env", self.env, ENVS)
-        v.one_of("method", self.method, METHODS)
+        v.one_of("method", self.method, registry.names())
         v.positive("num_envs", self.num_envs, integer=True)
         v.positive("rollout_steps", self.rollout_steps, integer=True)
         v.positive("num_outer_steps", self.num_outer_steps, integer=True)
@@ -156,6 +156,10 @@ def _set_dotted(obj, fields: dict[str, Any], parts: list[str], value: Any, dotte
     """Set `dotted` (split into `parts`) in `fields`, the dict form of the config `obj`."""
     names = {f.name for f in dataclasses.fields(obj)}
     head = parts[0]
+    moved = getattr(type(obj), "MOVED", {})
+    if head in moved:
+        new = dotted[:len(dotted) - len(".".join(parts))] + moved[head]
+        raise v.ConfigError(f"{dotted}: moved to {new}")
     if head not in names:
         raise v.ConfigError(f"{dotted}: unknown field {head!r} of {type(obj).__name__}; known: {sorted(names)}")
     current = getattr(obj, head)
@@ -206,7 +210,28 @@ def _coerce(value: Any, current: Any, dotted: str) -> Any:
     return value
 
 
+def moved_fields(cls, d: dict[str, Any]) -> dict[str, Any]:
+    """`d` with the fields a section lists as moved (its MOVED: old name -> new dotted name
+    within the section) put where they are now, so that a config.json written before a move
+    still loads. A value given under both names is an error."""
+    moved = getattr(cls, "MOVED", {})
+    if not any(name in d for name in moved):
+        return d
+    d = {k: (dict(x) if isinstance(x, dict) else x) for k, x in d.items()}
+    for old, new in moved.items():
+        if old not in d:
+            continue
+        *sections, field = new.split(".")
+        target = d
+        for section in sections:
+            target = target.setdefault(section, {})
+        v.require(field not in target, old, f"is given twice: under its old name and as {new}")
+        target[field] = d.pop(old)
+    return d
+
+
 def _from_dict(cls, d: dict[str, Any], prefix: str):
+    d = moved_fields(cls, d)
     hints = typing.get_type_hints(cls)
     known = {f.name for f in dataclasses.fields(cls)}
     unknown = set(d) - known
@@ -231,7 +256,7 @@ def _from_dict(cls, d: dict[str, Any], prefix: str):
 
 
 # ---- presets --------------------------------------------------------------------------------
-# tiny: seconds, for tests. quick: minutes on a laptop CPU. session: about 20 minutes of one GPU.
+# tiny: seconds, for tests. quick: minutes on a laptop CPU. session: one GPU session (timings: README).
 # paper: the paper's budget (128 envs, 5000 outer steps).
 
 
@@ -244,9 +269,8 @@ def _tiny(env: str) -> Config:
 
 
 def _quick(env: str) -> Config:
-    # nav: 200 outer steps (100 k student env steps), enough for the student to reach goals on held-out
-    # maps within minutes of a laptop CPU (README); a quadruped outer step costs an order of magnitude
-    # more there, so it keeps 40
+    # nav: 200 outer steps (100 k student env steps), sized to run in minutes on a laptop CPU (what
+    # it reaches: README); a quadruped outer step costs an order of magnitude more, so it keeps 40
     return Config(env=env, num_envs=16, rollout_steps=32, num_outer_steps=200 if env == "nav" else 40,
                   vae=VAEConfig(steps=1500, widths=(16, 32, 64), hidden=256, kl_warmup_steps=300, log_every=500,
                                 extra_tasks=5000),

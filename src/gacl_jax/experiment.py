@@ -45,7 +45,7 @@ import numpy as np
 
 import gacl_jax
 from gacl_jax import checkpoint
-from gacl_jax.config import Config
+from gacl_jax.config import Config, moved_fields
 from gacl_jax.validation import ConfigError
 from gacl_jax.train import check_hparams, make_train, sweep_field
 from gacl_jax.validation import GaclError, positive, require
@@ -169,7 +169,9 @@ def load_run_config(out_dir: str | pathlib.Path) -> dict:
 
 
 def _missing_fields(cls, d: dict, prefix: str) -> list[str]:
-    """The dotted fields of dataclass `cls` (sections included) that the dict `d` lacks."""
+    """The dotted fields of dataclass `cls` (sections included) that the dict `d` lacks (fields
+    under the names they had before they moved count: `config.moved_fields`)."""
+    d = moved_fields(cls, d)
     missing = []
     for f in dataclasses.fields(cls):
         if f.name not in d:

@@ -28,11 +28,15 @@ With `num_devices=None` (the default) no mesh and no constraint enter the progra
 
 Sweeps: `train(key, hparams)` takes the SWEEPABLE hyperparameters as traced numbers kept in the
 train state, so `jax.vmap(train)(keys, hparams)` runs several values (times seeds) in one
-compiled program.
+compiled program. The swept `student.*` fields reach PPO as a `ppo.Coefficients` pytree
+(`student_coefficients`; the frozen PPOConfig is never touched), `curriculum.epsilon` reaches the
+curriculum state through its method's `set_epsilon` (curriculum/base.py's `Method`).
+
+What the loop needs of a curriculum (`cfg.method`'s, from curriculum/registry.py) and of the
+env is written in curriculum/base.py.
 """
 from __future__ import annotations
 
-import copy
 import functools
 from typing import Any, Callable
 
@@ -46,9 +50,9 @@ from gacl_jax import domains
 from gacl_jax import validation as v
 from gacl_jax.agents import networks, ppo
 from gacl_jax.config import Config
-from gacl_jax.curriculum import methods, regret
-from gacl_jax.curriculum import teacher as teacher_lib
+from gacl_jax.curriculum import base, regret, registry
 from gacl_jax.envs import randomisation
+from gacl_jax.jaxutil import masked_mean
 
 NUM_SNAPSHOT_TASKS = 4  # tasks kept from the latest outer step, for figures of what the teacher wrote
 ENV_AXIS = "envs"  # the mesh axis that the env batch is split over (cfg.num_devices)
@@ -105,19 +109,15 @@ def episodes_of(transitions: ppo.Transition) -> dict:
 def episode_means(episodes: dict, prefix: str) -> dict:
     """Mean of each episode metric over the episodes that ended in the rollout ([T, S] arrays)."""
     done = episodes["done"]
-    count = jnp.sum(done)
-    out = {f"{prefix}/{k}": jnp.sum(v * done) / jnp.maximum(count, 1.0) for k, v in episodes["metrics"].items()}
-    out[f"{prefix}/episodes"] = count
+    out = {f"{prefix}/{k}": masked_mean(v, done, empty=0.0) for k, v in episodes["metrics"].items()}
+    out[f"{prefix}/episodes"] = jnp.sum(done)
     return out
 
 
 def normalised_return(episodes: dict, rewards: jax.Array, low: jax.Array, high: jax.Array) -> jax.Array:
     """[S]: the mean undiscounted return of the episodes that ended in the window (the partial
     return where none ended), mapped to [0, 1] over the task's achievable range [low, high]."""
-    done = episodes["done"]
-    count = jnp.sum(done, axis=0)
-    finished = jnp.sum(episodes["metrics"]["return"] * done, axis=0) / jnp.maximum(count, 1.0)
-    ret = jnp.where(count > 0, finished, jnp.sum(rewards, axis=0))
+    ret = masked_mean(episodes["metrics"]["return"], episodes["done"], axis=0, empty=jnp.sum(rewards, axis=0))
     return jnp.clip((ret - low) / jnp.maximum(high - low, 1e-6), 0.0, 1.0)
 
 
@@ -180,37 +180,20 @@ def check_hparams(cfg: Config, hparams: dict) -> None:
     for field, values in hparams.items():
         v.require(field in SWEEPABLE, field, f"cannot be swept; sweepable fields: {', '.join(SWEEPABLE)}")
         if field == "curriculum.epsilon":
-            v.require(_grounds(cfg), field, f"has no effect: method {cfg.method!r} never grounds (sweep it with "
-                      "gacl, gacl_no_task, gacl_no_performance or gacl_plr)")
+            grounding = [name for name in registry.names() if registry.get(name).grounds]
+            v.require(registry.get(cfg.method).grounds, field, f"has no effect: method {cfg.method!r} never grounds "
+                      f"(sweep it with {', '.join(grounding)})")
         if not isinstance(values, jax.core.Tracer):
             for x in np.ravel(np.asarray(values, np.float64)):
                 cfg.override({field: float(x)})
 
 
-def _grounds(cfg: Config) -> bool:
-    """Whether the teacher of cfg.method grounds with probability epsilon (gacl_plr's is gacl's)."""
-    method = "gacl" if cfg.method == "gacl_plr" else cfg.method
-    return method in teacher_lib.TEACHER_METHODS and teacher_lib.teacher_switches(cfg.replace(method=method))[1]
-
-
-def _with_epsilon(curriculum_state: Any, epsilon: jax.Array) -> Any:
-    """The curriculum state with its teacher's grounding probability (gacl_plr: its teacher's)."""
-    if isinstance(curriculum_state, teacher_lib.TeacherState):
-        return curriculum_state.replace(epsilon=epsilon)
-    return curriculum_state.replace(teacher=curriculum_state.teacher.replace(epsilon=epsilon))
-
-
-def _student_config(cfg: Config, hparams: dict) -> ppo.PPOConfig:
-    """cfg.student with the swept `student.*` fields as traced numbers. The copy skips
-    PPOConfig.__post_init__ on purpose: it type-checks Python numbers, and `check_hparams`
-    checked these values where they were concrete."""
-    values = {k.split(".", 1)[1]: x for k, x in hparams.items() if k.startswith("student.")}
-    if not values:
-        return cfg.student
-    student = copy.copy(cfg.student)
-    for name, x in values.items():
-        object.__setattr__(student, name, x)
-    return student
+def student_coefficients(cfg: Config, hparams: dict) -> ppo.Coefficients:
+    """cfg.student's numeric hyperparameters, the swept `student.*` fields of `hparams` (traced
+    float32 []) in place of the config's; `check_hparams` checked those values where they were
+    concrete."""
+    swept = {k.split(".", 1)[1]: x for k, x in hparams.items() if k.startswith("student.")}
+    return ppo.Coefficients.of(cfg.student).replace(**swept)
 
 
 def make_train(cfg: Config, reference: Any = None, vae_params: Any = None, verbose: bool = False,
@@ -241,7 +224,8 @@ def make_train(cfg: Config, reference: Any = None, vae_params: Any = None, verbo
     else:
         domains.check_custom(cfg, domain, reference)
     env = randomisation.randomised(domain.env, cfg.physics)
-    curriculum = methods.make_curriculum(cfg, domain, vae_params, verbose=verbose)
+    method = registry.get(cfg.method)
+    curriculum = method.build(cfg, domain, vae_params, verbose)
     network = networks.make_network(cfg.student, env.action_size)
     num_slots, num_steps = cfg.num_envs, cfg.rollout_steps
     num_snapshot = min(NUM_SNAPSHOT_TASKS, num_slots)
@@ -258,7 +242,7 @@ def make_train(cfg: Config, reference: Any = None, vae_params: Any = None, verbo
             if curriculum.needs_antagonist else None
         cstate = curriculum.init(k_c)
         if "curriculum.epsilon" in hparams:
-            cstate = _with_epsilon(cstate, hparams["curriculum.epsilon"])
+            cstate = method.set_epsilon(cstate, hparams["curriculum.epsilon"])
         # as many tasks as each outer step keeps, whatever the reference set's size
         snapshot = jax.tree.map(lambda x: x[np.arange(num_snapshot) % x.shape[0]], domain.reference)
         return replicate(mesh, TrainState(student=student, antagonist=antagonist, curriculum=cstate, key=key,
@@ -266,25 +250,23 @@ def make_train(cfg: Config, reference: Any = None, vae_params: Any = None, verbo
                                           hparams=hparams))
 
     def outer_step(ts: TrainState, _) -> tuple[TrainState, dict]:
-        student_cfg = _student_config(cfg, ts.hparams)
+        coefficients = student_coefficients(cfg, ts.hparams)
         key, k_prop, k_reset, k_roll_s, k_roll_a, k_upd_s, k_upd_a, k_obs = jax.random.split(ts.key, 8)
         tasks, proposal = curriculum.propose(ts.curriculum, k_prop)
         tasks = shard_envs(mesh, tasks)
         first = shard_envs(mesh, jax.vmap(env.reset)(jax.random.split(k_reset, num_slots), tasks))
-        # Robust PLR (curriculum/plr.py): a proposal's `student_mask` (bool [S]) names the slots
-        # the agents' policies learn from; the other slots are only scored.
-        slot_mask = getattr(proposal, "student_mask", None)
-        policy_mask = None if slot_mask is None else jnp.broadcast_to(slot_mask, (num_steps, num_slots))
+        # the slots the agents' policies learn from (all but robust PLR's new levels)
+        policy_mask = jnp.broadcast_to(proposal.student_mask, (num_steps, num_slots))
 
         def learn(agent, key_roll, key_update):
             """One agent's T steps on the outer step's tasks, its regret scores and PPO update.
             Every outer step starts fresh episodes, so a recurrent agent's hidden state starts at
             zeros (ppo.rollout carries it through the window and resets it at each done)."""
-            _, tr, last = ppo.rollout(student_cfg, network, agent, env, first, key_roll, num_steps)
+            _, tr, last = ppo.rollout(cfg.student, network, agent, env, first, key_roll, num_steps)
             tr, last = shard_envs(mesh, tr, env_axis=1), shard_envs(mesh, last)
-            scores = regret.agent_scores(tr, last, student_cfg.gamma, student_cfg.gae_lambda)
-            agent, m = ppo.update(student_cfg, network, agent, tr, last, key_update, policy_mask=policy_mask,
-                                  shard_minibatches=shard_minibatches)
+            scores = regret.agent_scores(tr, last, coefficients.gamma, coefficients.gae_lambda)
+            agent, m = ppo.update(cfg.student, network, agent, tr, last, key_update, policy_mask=policy_mask,
+                                  shard_minibatches=shard_minibatches, coefficients=coefficients)
             return agent, m, episodes_of(tr), scores, tr.reward
 
         # The student and the antagonist (methods with one) learn side by side through one vmap:
@@ -306,11 +288,11 @@ def make_train(cfg: Config, reference: Any = None, vae_params: Any = None, verbo
         scores_s, scores_a = _index(scores, 0), _index(scores, last)
 
         low, high = jax.vmap(env.return_range)(tasks)
-        results = methods.Results(student=scores_s, antagonist=scores_a,
+        results = base.Results(student=scores_s, antagonist=scores_a,
                                   student_return_norm=normalised_return(_index(episodes, 0), rewards[0], low, high))
         cstate, m_c = curriculum.observe(ts.curriculum, proposal, results, k_obs)
         metrics.update(m_c)
-        nonfinite = jnp.maximum(nonfinite, m_c.get("teacher/nonfinite", jnp.float32(0.0)))
+        nonfinite = jnp.maximum(nonfinite, m_c.get(base.NONFINITE_METRIC, jnp.float32(0.0)))
 
         metrics.update(domain.difficulty_metrics(tasks, proposal.grounded))
         metrics["grounded_share"] = jnp.mean(proposal.grounded.astype(jnp.float32))

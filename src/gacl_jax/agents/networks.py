@@ -1,8 +1,12 @@
 """Actor-critic networks (Flax linen): a Gaussian policy and a value function as separate MLPs,
-optionally behind a shared recurrent (GRU) torso."""
+optionally behind a shared recurrent (GRU) torso.
+
+This module knows nothing of PPO: `make_network` reads the network's fields of any settings
+object (`NetworkSettings`: ppo.PPOConfig is one), and ppo.py imports ACTIVATIONS from here.
+"""
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Callable
+from typing import Callable, Protocol
 
 import distrax
 import flax.linen as nn
@@ -12,10 +16,17 @@ import numpy as np
 
 from gacl_jax import validation as v
 
-if TYPE_CHECKING:
-    from gacl_jax.agents.ppo import PPOConfig
-
 ACTIVATIONS = {"tanh": nn.tanh, "relu": nn.relu, "silu": nn.silu, "elu": nn.elu}
+
+
+class NetworkSettings(Protocol):
+    """The fields `make_network` reads (ppo.PPOConfig has them)."""
+
+    hidden_sizes: tuple[int, ...]
+    activation: str
+    init_log_std: float
+    recurrent: str  # "none" or "gru"
+    recurrent_size: int
 
 
 def orthogonal(scale: float) -> Callable:
@@ -100,7 +111,7 @@ class ActorCritic(nn.Module):
         return dist, value
 
 
-def make_network(cfg: PPOConfig, action_dim: int) -> ActorCritic:
+def make_network(cfg: NetworkSettings, action_dim: int) -> ActorCritic:
     """The actor-critic described by `cfg` (hidden_sizes, activation, init_log_std, recurrent,
     recurrent_size)."""
     v.positive("action_dim", action_dim, integer=True)

@@ -85,6 +85,25 @@ class PPOConfig:
         v.positive("recurrent_size", self.recurrent_size, integer=True)
 
 
+@struct.dataclass
+class Coefficients:
+    """The fields of a PPOConfig that enter the compiled program only as numbers: Python floats
+    (`of(cfg)`), or traced float32 [] where a sweep vmaps over them (train.py). Passing them
+    apart from the frozen, validated PPOConfig keeps tracers out of it."""
+
+    learning_rate: Any
+    gamma: Any
+    gae_lambda: Any
+    clip_eps: Any
+    vf_coef: Any
+    ent_coef: Any
+    max_grad_norm: Any
+
+    @classmethod
+    def of(cls, cfg: PPOConfig) -> "Coefficients":
+        return cls(**{f.name: getattr(cfg, f.name) for f in dataclasses.fields(cls)})
+
+
 def check_batch(cfg: PPOConfig, num_steps: int, num_envs: int, field_prefix: str = "ppo") -> None:
     """Raise ConfigError naming `{field_prefix}.num_minibatches` unless it divides num_steps * num_envs
     (recurrent: num_envs, since minibatches split the envs)."""
@@ -217,13 +236,15 @@ def normalize(cfg: PPOConfig, stats: RunningStats, obs: jax.Array) -> jax.Array:
 # ---- acting ---------------------------------------------------------------------------------
 
 
-def make_optimizer(cfg: PPOConfig) -> optax.GradientTransformation:
+def make_optimizer(cfg: PPOConfig, coefficients: Coefficients | None = None) -> optax.GradientTransformation:
     """clip_by_global_norm(max_grad_norm) then Adam (eps 1e-5), the learning rate linearly
-    annealed to 0 when cfg.anneal_lr."""
-    lr = cfg.learning_rate
+    annealed to 0 when cfg.anneal_lr; learning_rate and max_grad_norm from `coefficients`
+    (default: cfg's own)."""
+    coef = Coefficients.of(cfg) if coefficients is None else coefficients
+    lr = coef.learning_rate
     if cfg.anneal_lr:
-        lr = optax.linear_schedule(cfg.learning_rate, 0.0, cfg.anneal_updates * cfg.update_epochs * cfg.num_minibatches)
-    return optax.chain(optax.clip_by_global_norm(cfg.max_grad_norm), optax.adam(lr, eps=1e-5))
+        lr = optax.linear_schedule(coef.learning_rate, 0.0, cfg.anneal_updates * cfg.update_epochs * cfg.num_minibatches)
+    return optax.chain(optax.clip_by_global_norm(coef.max_grad_norm), optax.adam(lr, eps=1e-5))
 
 
 def init_agent(cfg: PPOConfig, network: ActorCritic, key: jax.Array, obs_size: int) -> AgentState:
@@ -337,9 +358,12 @@ def gae(rewards: jax.Array, values: jax.Array, terminated: jax.Array, truncated:
     return advantages, advantages + values
 
 
-def ppo_loss(cfg: PPOConfig, network: ActorCritic, params, batch: LossBatch) -> tuple[jax.Array, dict]:
+def ppo_loss(cfg: PPOConfig, network: ActorCritic, params, batch: LossBatch,
+             coefficients: Coefficients | None = None) -> tuple[jax.Array, dict]:
     """Clipped surrogate (over policy_mask) + vf_coef * (clipped) value loss (over all samples)
-    - ent_coef * entropy (over policy_mask). Returns (total [], dict of float32 [] terms)."""
+    - ent_coef * entropy (over policy_mask), clip_eps, vf_coef and ent_coef from `coefficients`
+    (default: cfg's own). Returns (total [], dict of float32 [] terms)."""
+    coef = Coefficients.of(cfg) if coefficients is None else coefficients
     if network.is_recurrent:
         log_prob, entropy_all, new_value = _unroll(network, params, batch)
     else:
@@ -354,23 +378,23 @@ def ppo_loss(cfg: PPOConfig, network: ActorCritic, params, batch: LossBatch) -> 
         return (mask * x).sum() / denom
 
     surrogate = jnp.minimum(ratio * batch.advantage,
-                            jnp.clip(ratio, 1.0 - cfg.clip_eps, 1.0 + cfg.clip_eps) * batch.advantage)
+                            jnp.clip(ratio, 1.0 - coef.clip_eps, 1.0 + coef.clip_eps) * batch.advantage)
     policy_loss = -masked_mean(surrogate)
     entropy = masked_mean(entropy_all)
 
     value_error = jnp.square(new_value - batch.target)
     if cfg.clip_value:
-        clipped_value = batch.value + jnp.clip(new_value - batch.value, -cfg.clip_eps, cfg.clip_eps)
+        clipped_value = batch.value + jnp.clip(new_value - batch.value, -coef.clip_eps, coef.clip_eps)
         value_error = jnp.maximum(value_error, jnp.square(clipped_value - batch.target))
     value_loss = 0.5 * value_error.mean()
 
-    total = policy_loss + cfg.vf_coef * value_loss - cfg.ent_coef * entropy
+    total = policy_loss + coef.vf_coef * value_loss - coef.ent_coef * entropy
     return total, {
         "policy_loss": policy_loss,
         "value_loss": value_loss,
         "entropy": entropy,
         "approx_kl": masked_mean((ratio - 1.0) - log_ratio),
-        "clip_frac": masked_mean((jnp.abs(ratio - 1.0) > cfg.clip_eps).astype(jnp.float32)),
+        "clip_frac": masked_mean((jnp.abs(ratio - 1.0) > coef.clip_eps).astype(jnp.float32)),
     }
 
 
@@ -414,7 +438,8 @@ def _check_transitions(transitions: Transition, last_value: jax.Array, policy_ma
 
 def update(cfg: PPOConfig, network: ActorCritic, agent_state: AgentState, transitions: Transition,
            last_value: jax.Array, key: jax.Array, policy_mask: jax.Array | None = None,
-           shard_minibatches: Callable[[Any], Any] | None = None) -> tuple[AgentState, dict]:
+           shard_minibatches: Callable[[Any], Any] | None = None,
+           coefficients: Coefficients | None = None) -> tuple[AgentState, dict]:
     """One PPO update from a rollout: GAE -> advantage normalisation -> update_epochs passes of
     num_minibatches shuffled minibatches of the T*B samples (recurrent network: of the B env
     windows, the recurrence re-run over each from transitions.hidden[0]).
@@ -426,6 +451,7 @@ def update(cfg: PPOConfig, network: ActorCritic, agent_state: AgentState, transi
     shard_minibatches (optional; train.py's sharding over devices) places each epoch's shuffled
     minibatches [num_minibatches, n, ...], splitting axis 1, so every device computes the
     gradient of its share of a minibatch and XLA all-reduces them.
+    coefficients: the numeric hyperparameters (default: cfg's own; a sweep's traced values).
     Returns (agent_state, metrics): float32 [] policy_loss, value_loss, entropy, approx_kl,
     clip_frac, grad_norm (before clipping; means over minibatch steps; value_loss in the
     critic's standardised units when normalize_returns), explained_variance
@@ -440,9 +466,10 @@ def update(cfg: PPOConfig, network: ActorCritic, agent_state: AgentState, transi
     if network.is_recurrent:
         chex.assert_shape(transitions.hidden, (num_steps, num_envs, network.recurrent_size),
                           custom_message="update: transitions.hidden must be [T, B, recurrent_size]")
+    coef = Coefficients.of(cfg) if coefficients is None else coefficients
     t = transitions
     advantages, returns = gae(t.reward, t.value, t.terminated, t.truncated, t.bootstrap_value, last_value,
-                              cfg.gamma, cfg.gae_lambda)
+                              coef.gamma, coef.gae_lambda)
     mask = jnp.ones_like(t.reward) if policy_mask is None else policy_mask.astype(jnp.float32)
     if cfg.normalize_advantages:
         advantages = _normalize_advantages(advantages, mask)
@@ -470,8 +497,8 @@ def update(cfg: PPOConfig, network: ActorCritic, agent_state: AgentState, transi
         size = num_steps * num_envs
         batch = jax.tree.map(lambda x: x.reshape((size,) + x.shape[2:]), batch)
 
-    tx = make_optimizer(cfg)
-    grad_fn = jax.value_and_grad(functools.partial(ppo_loss, cfg, network), has_aux=True)
+    tx = make_optimizer(cfg, coef)
+    grad_fn = jax.value_and_grad(functools.partial(ppo_loss, cfg, network, coefficients=coef), has_aux=True)
 
     def minibatch_step(carry, minibatch):
         params, opt_state = carry

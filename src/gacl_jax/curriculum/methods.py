@@ -1,73 +1,32 @@
-"""Curricula behind one interface: where each outer step's tasks come from, and what is learnt.
+"""The curricula without a level buffer: base, manual, dr and the teacher methods.
 
-A curriculum is three pure functions over its own state pytree (`init`, `propose`, `observe`),
-so the training loop in train.py never branches on the method, and a new curriculum is one
-class in one file:
-
-    state = curriculum.init(key)
-    tasks, proposal = curriculum.propose(state, key)        # tasks: a task pytree [S]
-    ...  student (and antagonist) run on the tasks  ...
-    state, metrics = curriculum.observe(state, proposal, results, key)
-
-Methods (`Config.method`):
-- gacl, gacl_no_grounding, gacl_no_task, gacl_no_performance, clutr: `TeacherCurriculum` — a PPO
+Methods (`Config.method`; curriculum/base.py says what a curriculum provides, registry.py
+names them all):
+- gacl, gacl_no_grounding, gacl_no_task, gacl_no_performance, clutr: `TeacherCurriculum`, a PPO
   teacher acting in the task VAE's latent space with regret as reward; the ablations and CLUTR
   are settings of it (epsilon, teacher input, done flags), see curriculum/teacher.py.
 - paired: the same teacher writing the task directly (a grid of obstacle logits, or a coarse
   heightmap), no VAE.
 - base: reference tasks uniformly. manual: reference tasks sorted by difficulty, the pool
-  growing in equal stages. dr: the deployment generator (an oracle: it samples the evaluation
-  distribution).
-- plr, accel, gacl_plr: a prioritised level buffer over the VAE's latent space (robust PLR,
-  ACCEL's edits, GACL's teacher proposing the new levels), see curriculum/plr.py.
+  growing in equal stages (`Config.manual_stages`). dr: the deployment generator (an oracle: it
+  samples the evaluation distribution).
+plr, accel and gacl_plr are in curriculum/plr.py.
 """
 from __future__ import annotations
 
+import functools
 import os
 import pathlib
-from typing import Any, Callable, Protocol
+from typing import Any, Callable
 
 import jax
 import jax.numpy as jnp
 from flax import struct
 
+from gacl_jax.curriculum import base
+from gacl_jax.curriculum import regret as regret_lib
 from gacl_jax.curriculum import teacher as teacher_lib
-from gacl_jax.curriculum.regret import AgentScores
-
-
-@struct.dataclass
-class Results:
-    """What the student and antagonist did on the proposed tasks (leading axis S = task slots).
-
-    student, antagonist: AgentScores [S] (antagonist is the student's where there is none).
-    student_return_norm: float32 [S], the student's mean episode return on the task, normalised
-        to [0, 1] over the task's achievable range.
-    """
-
-    student: AgentScores
-    antagonist: AgentScores
-    student_return_norm: jax.Array
-
-
-class Curriculum(Protocol):
-    needs_antagonist: bool
-
-    def init(self, key: jax.Array) -> Any: ...
-
-    def propose(self, state: Any, key: jax.Array) -> tuple[Any, Any]: ...
-
-    def observe(self, state: Any, proposal: Any, results: Results, key: jax.Array) -> tuple[Any, dict]: ...
-
-
-def take(tasks: Any, index: jax.Array) -> Any:
-    """Tasks at `index` ([S] ints) from a task batch."""
-    return jax.tree.map(lambda x: x[index], tasks)
-
-
-def _masked_mean(x: jax.Array, mask: jax.Array) -> jax.Array:
-    """Mean of x over mask (NaN where the mask is empty)."""
-    count = jnp.sum(mask)
-    return jnp.where(count > 0, jnp.sum(jnp.where(mask, x, 0.0)) / jnp.maximum(count, 1), jnp.nan)
+from gacl_jax.jaxutil import masked_mean
 
 
 def _no_observation(state, proposal, results, key):
@@ -79,11 +38,9 @@ class _Empty:
     pass
 
 
-@struct.dataclass
-class Grounding:
-    """The proposal of a curriculum without a teacher: which slots run reference tasks."""
-
-    grounded: jax.Array  # bool [S]
+def _reference_proposal(num_slots: int) -> base.Proposal:
+    """Every slot grounded (a reference task) and learnt from."""
+    return base.Proposal(grounded=jnp.ones(num_slots, bool), student_mask=base.all_slots(num_slots))
 
 
 class BaseCurriculum:
@@ -100,7 +57,7 @@ class BaseCurriculum:
 
     def propose(self, state, key):
         index = jax.random.randint(key, (self.num_slots,), 0, self.num_reference)
-        return take(self.reference, index), Grounding(jnp.ones(self.num_slots, bool))
+        return base.take(self.reference, index), _reference_proposal(self.num_slots)
 
     observe = staticmethod(_no_observation)
 
@@ -114,7 +71,7 @@ class ManualCurriculum:
     def __init__(self, reference: Any, difficulty: jax.Array, num_slots: int, num_outer_steps: int,
                  num_stages: int):
         order = jnp.argsort(difficulty)
-        self.reference = take(reference, order)
+        self.reference = base.take(reference, order)
         self.num_reference = int(order.shape[0])
         self.num_slots, self.num_outer_steps, self.num_stages = num_slots, num_outer_steps, num_stages
 
@@ -127,7 +84,7 @@ class ManualCurriculum:
 
     def propose(self, state, key):
         index = jax.random.randint(key, (self.num_slots,), 0, self.pool_size(state["step"]))
-        return take(self.reference, index), Grounding(jnp.ones(self.num_slots, bool))
+        return base.take(self.reference, index), _reference_proposal(self.num_slots)
 
     def observe(self, state, proposal, results, key):
         return {"step": state["step"] + 1}, {"manual_pool": self.pool_size(state["step"]).astype(jnp.float32)}
@@ -146,40 +103,47 @@ class GeneratorCurriculum:
         return _Empty()
 
     def propose(self, state, key):
-        return self.sample_tasks(key, self.num_slots), Grounding(jnp.zeros(self.num_slots, bool))
+        proposal = base.Proposal(grounded=jnp.zeros(self.num_slots, bool), student_mask=base.all_slots(self.num_slots))
+        return self.sample_tasks(key, self.num_slots), proposal
 
     observe = staticmethod(_no_observation)
 
 
 @struct.dataclass
-class TeacherProposal:
+class TeacherProposal(base.Proposal):
+    """grounded, student_mask (every slot) as base.Proposal; proposal (the teacher's step),
+    recorded_latent float32 [S, L] (what the teacher's state records), decode_repaired,
+    decode_replaced bool [S]."""
+
     proposal: teacher_lib.Proposal
-    grounded: jax.Array          # bool [S]
-    recorded_latent: jax.Array   # float32 [S, L], what the teacher's state records
-    decode_repaired: jax.Array   # bool [S]
-    decode_replaced: jax.Array   # bool [S]
+    recorded_latent: jax.Array
+    decode_repaired: jax.Array
+    decode_replaced: jax.Array
 
 
 class TeacherCurriculum:
     """A PPO teacher whose action is decoded into a task (GACL, its ablations, CLUTR, PAIRED).
 
-    decode(action [S, A], key) -> (tasks [S], stats {'repaired', 'replaced': bool [S]}) turns the
-    bounded action into valid tasks (the frozen VAE decoder, or PAIRED's direct writer);
-    reference_latents [N, A] are the encoded means of the reference tasks, recorded in the
-    teacher's state when a slot is grounded (PAIRED never grounds: zeros).
+    method: which teacher (teacher.TEACHER_METHODS: its switches and whether it grounds; gacl_plr
+    runs gacl's). decode(action [S, A], key) -> (tasks [S], stats {'repaired', 'replaced': bool
+    [S]}) turns the bounded action into valid tasks (the frozen VAE decoder, or PAIRED's direct
+    writer); reference_latents [N, A] are the encoded means of the reference tasks, recorded in
+    the teacher's state when a slot is grounded (PAIRED never grounds: zeros). The teacher's
+    reward is the regret of cfg.curriculum.regret.
     """
 
     needs_antagonist = True
 
-    def __init__(self, cfg, decode, reference: Any, reference_latents: jax.Array, num_slots: int,
-                 action_dim: int, regret_fn):
-        self.cfg, self.decode, self.reference = cfg, decode, reference
+    def __init__(self, cfg, method: str, decode, reference: Any, reference_latents: jax.Array, num_slots: int,
+                 action_dim: int):
+        self.cfg, self.method, self.decode, self.reference = cfg, method, decode, reference
         self.reference_latents = reference_latents
         self.num_reference = int(reference_latents.shape[0])
-        self.num_slots, self.action_dim, self.regret_fn = num_slots, action_dim, regret_fn
+        self.num_slots, self.action_dim = num_slots, action_dim
+        self.regret_fn = regret_lib.get(cfg.curriculum.regret)
 
     def init(self, key):
-        return teacher_lib.init_teacher(self.cfg, key, self.num_slots, action_dim=self.action_dim)
+        return teacher_lib.init_teacher(self.cfg, key, self.num_slots, action_dim=self.action_dim, method=self.method)
 
     def propose(self, state, key):
         k_prop, k_dec, k_ground, k_ref = jax.random.split(key, 4)
@@ -187,20 +151,24 @@ class TeacherCurriculum:
         tasks, stats = self.decode(proposal.z, k_dec)
         grounded = teacher_lib.ground(k_ground, state.epsilon, self.num_slots)
         index = teacher_lib.reference_indices(k_ref, self.num_slots, self.num_reference)
-        tasks = teacher_lib.where_grounded(grounded, take(self.reference, index), tasks)
+        tasks = teacher_lib.where_grounded(grounded, base.take(self.reference, index), tasks)
         recorded = jnp.where(grounded[:, None], self.reference_latents[index], proposal.z)
-        return tasks, TeacherProposal(proposal, grounded, recorded, stats["repaired"], stats["replaced"])
+        return tasks, TeacherProposal(grounded=grounded, student_mask=base.all_slots(self.num_slots),
+                                      proposal=proposal, recorded_latent=recorded,
+                                      decode_repaired=stats["repaired"], decode_replaced=stats["replaced"])
 
-    def observe(self, state, tp: TeacherProposal, results: Results, key):
+    def observe(self, state, tp: TeacherProposal, results: base.Results, key):
         k_obs, k_upd = jax.random.split(key)
         regret = self.regret_fn(results.student, results.antagonist)
         state = teacher_lib.observe(self.cfg, state, tp.proposal, regret, tp.recorded_latent,
                                     results.student_return_norm, tp.grounded, k_obs)
         state, metrics = teacher_lib.maybe_update(self.cfg, state, k_upd)
         metrics.update(teacher_lib.policy_summary(self.cfg, state))
-        ret_teacher = _masked_mean(results.student_return_norm, ~tp.grounded)
-        ret_ground = _masked_mean(results.student_return_norm, tp.grounded)
-        state = state.replace(epsilon=teacher_lib.adapt_epsilon(self.cfg, state.epsilon, ret_ground, ret_teacher))
+        ret_teacher = masked_mean(results.student_return_norm, ~tp.grounded)
+        ret_ground = masked_mean(results.student_return_norm, tp.grounded)
+        state = state.replace(epsilon=teacher_lib.adapt_epsilon(self.cfg.curriculum, state.epsilon, ret_ground,
+                                                                ret_teacher))
+        # metrics["nonfinite"] (ppo.update's) becomes base.NONFINITE_METRIC
         metrics = {f"teacher/{k}": v for k, v in metrics.items()}
         metrics.update({
             "regret": jnp.mean(regret),
@@ -211,6 +179,11 @@ class TeacherCurriculum:
             "student_return_norm_grounded": ret_ground,
         })
         return state, metrics
+
+
+def set_epsilon(state: teacher_lib.TeacherState, epsilon: jax.Array) -> teacher_lib.TeacherState:
+    """A teacher's state with grounding probability `epsilon` (float32 [])."""
+    return state.replace(epsilon=epsilon)
 
 
 VAE_SEED = 4242  # key of the VAE pretraining when make_train trains one
@@ -258,24 +231,37 @@ def check_vae_params(cfg, vae_params) -> None:
     v.require(same, "vae.widths", "the given vae_params have another architecture than cfg.vae (widths / hidden)")
 
 
-def make_curriculum(cfg, domain, vae_params=None, verbose: bool = False) -> Curriculum:
-    """The curriculum of `cfg.method` over `domain` (see the module docstring)."""
-    from gacl_jax.curriculum import plr, regret
+# ---- the methods ------------------------------------------------------------------------------
 
-    num_slots, reference = cfg.num_envs, domain.reference
-    if cfg.method == "base":
-        return BaseCurriculum(reference, num_slots)
-    if cfg.method == "manual":
-        return ManualCurriculum(reference, domain.difficulty(reference), num_slots, cfg.num_outer_steps,
-                                cfg.manual_stages)
-    if cfg.method == "dr":
-        return GeneratorCurriculum(domain.env.sample_target_tasks, num_slots)
-    regret_fn = regret.get(cfg.curriculum.regret)
-    if cfg.method == "paired":
+
+def _build_base(cfg, domain, vae_params, verbose):
+    return BaseCurriculum(domain.reference, cfg.num_envs)
+
+
+def _build_manual(cfg, domain, vae_params, verbose):
+    return ManualCurriculum(domain.reference, domain.difficulty(domain.reference), cfg.num_envs, cfg.num_outer_steps,
+                            cfg.manual_stages)
+
+
+def _build_dr(cfg, domain, vae_params, verbose):
+    return GeneratorCurriculum(domain.env.sample_target_tasks, cfg.num_envs)
+
+
+def _build_teacher(method: str, cfg, domain, vae_params, verbose):
+    """A teacher method in the task VAE's latent space (paired: writing tasks directly)."""
+    if method == "paired":
         action_dim, decode = domain.direct_writer()
-        return TeacherCurriculum(cfg, decode, reference, jnp.zeros((1, action_dim)), num_slots, action_dim, regret_fn)
-    if cfg.method in plr.METHODS:
-        latent_space = task_vae(cfg, reference, vae_params, verbose) if plr.needs_vae(cfg) else None
-        return plr.make_plr_curriculum(cfg, reference, num_slots, latent_space, regret_fn)
-    decode, latents = task_vae(cfg, reference, vae_params, verbose)
-    return TeacherCurriculum(cfg, decode, reference, latents, num_slots, cfg.vae.latent_dim, regret_fn)
+        latents = jnp.zeros((1, action_dim))
+    else:
+        decode, latents = task_vae(cfg, domain.reference, vae_params, verbose)
+        action_dim = cfg.vae.latent_dim
+    return TeacherCurriculum(cfg, method, decode, domain.reference, latents, cfg.num_envs, action_dim)
+
+
+METHODS = (
+    *(base.Method(name, functools.partial(_build_teacher, name), set_epsilon=set_epsilon if grounds else None)
+      for name, grounds in teacher_lib.TEACHER_GROUNDS.items()),
+    base.Method("base", _build_base),
+    base.Method("manual", _build_manual),
+    base.Method("dr", _build_dr),
+)

@@ -8,12 +8,12 @@ score) was highest. Every outer step, each task slot on its own
              P_C(i) = staleness_i / sum_j staleness_j          (`replay_probabilities`)
     or runs a NEW level: a latent from the prior N(0, I), clipped to the teacher's box
              (curriculum.latent_bound) and decoded by the frozen VAE, or a reference task
-             (curriculum.plr_new_levels); gacl_plr: the GACL teacher's proposal.
+             (curriculum.plr.new_levels); gacl_plr: the GACL teacher's proposal.
 
 rank_i is the rank of level i's score among the filled entries (1 = highest), staleness_i the
 outer steps since it last ran. Every level that ran gets its score refreshed; a new level takes
 the place of the lowest-scoring entry when its score is higher (`record`). Scores
-(curriculum.plr_score): "pvl", the positive value loss (the mean of the positive GAE
+(curriculum.plr.score): "pvl", the positive value loss (the mean of the positive GAE
 advantages over the window), or "max_mc", the best discounted return the student ever reached
 on the level minus the critic's value of the level's first observation. (ACCEL's max-MC
 averages R_max - V(s_t) over the window's steps; `Results` carries V only at the first
@@ -22,16 +22,16 @@ observation, from where the level's returns are measured.)
 Methods:
 - plr: robust PLR (Jiang, Dennis, Parker-Holder, Foerster, Grefenstette, Rocktaeschel 2021,
   "Replay-Guided Adversarial Environment Design"): the student's policy learns only from
-  replayed levels, new ones are only scored (curriculum.plr_robust; off: PLR with every
-  level in the update). The decision is per slot, not per batch, so a proposal carries a
-  per-slot `student_mask` that train.py hands to `ppo.update` as its policy mask. The actor
+  replayed levels, new ones are only scored (curriculum.plr.robust; off: PLR with every
+  level in the update). The decision is per slot, not per batch: the proposal's per-slot
+  `student_mask` (curriculum/base.py) is the agents' policy mask in `ppo.update`. The actor
   and critic are separate networks (agents/networks.py), so the policy gets no gradient from
   new levels; the critic still fits them, which keeps the values their scores use calibrated.
   (Adam's momentum still moves the policy a little on a step where no slot replays.)
 - accel: ACCEL (Parker-Holder, Jiang, Dennis, Samvelyan, Foerster, Grefenstette, Rocktaeschel
   2022, "Evolving Curricula with Regret-Based Environment Design"): PLR plus edits. Every
   replayed level (drawn by the priority, so high regret) leaves a child, its latent moved by
-  a Gaussian step of std curriculum.accel_edit_std (then clipped to the box). The child runs
+  a Gaussian step of std curriculum.plr.edit_std (then clipped to the box). The child runs
   on its slot's next new-level draw, is scored like any new level and enters the buffer by
   its score. ACCEL edits the replayed batch and evaluates the children in the same
   iteration; here the children wait one outer step, so no slot runs twice.
@@ -42,27 +42,14 @@ Methods:
   `mask_grounded` switch is on). Student and antagonist follow robust PLR's mask, as in
   REPAIRED (PAIRED with robust PLR, from the robust PLR paper).
 
-Defaults (robust PLR's MiniGrid settings): replay probability p = 0.5, rank prioritisation
-with temperature beta = 0.3, staleness weight rho = 0.3, positive value loss. Their buffer
-held 4000 levels; plr_capacity defaults to 256 because a level's expected wait between
-replays is C / (p S) outer steps: 16 at the quick preset's S = 32 slots with C = 256, but 250,
-longer than the quick run, with 4000. At the paper's size (S = 128, 5000 outer steps) a larger
-buffer (1000 to 4000) keeps levels longer at the same wait-to-run ratio as robust PLR's.
-plr_min_fill = 0.5: replays start once half the buffer is filled, so the first ones choose
-among C / 2 scored levels, not the first batch. plr_deduplicate on: a reference task drawn
-twice, or two decodes repaired into the same map, would otherwise take two entries (the check
-compares 64-bit fingerprints, [S, C] per step). accel_edit_std = 0.1, measured on the quick
-preset's nav VAE over 256 prior latents: a step of 0.1 changes 1.5 % of the 900 cells (0.7 %
-at 0.05, 2.9 % at 0.2, 6.6 % at 0.5), leaves no child equal to its parent, and moves D_nav by
-0.018 on average against a spread (std) of 0.12 among the parents: a near neighbour that is
-still a new level, as ACCEL's few-cell edits are.
-
 plr and accel share one compiled program (edits are a traced switch in the state). Everything
 is pure and jittable with fixed shapes; the buffer lives in the curriculum state that
 train.py's scan carries.
 """
 from __future__ import annotations
 
+import dataclasses
+import functools
 import math
 from typing import Any, Callable
 
@@ -71,11 +58,55 @@ import jax.numpy as jnp
 from flax import struct
 
 from gacl_jax import validation as v
-from gacl_jax.curriculum import methods
+from gacl_jax.curriculum import base, methods
 from gacl_jax.curriculum import teacher as teacher_lib
 from gacl_jax.curriculum.regret import AgentScores
+from gacl_jax.jaxutil import masked_mean
 
-METHODS = ("plr", "accel", "gacl_plr")
+
+@dataclasses.dataclass(frozen=True)
+class PLRSettings:
+    """The level buffer of plr, accel and gacl_plr (`curriculum.plr` of a Config).
+
+    Defaults are robust PLR's MiniGrid settings where they have one: replay probability
+    replay_prob p = 0.5, rank prioritisation with temperature beta = 0.3, staleness weight
+    staleness rho = 0.3, score "pvl" (positive value loss; or "max_mc").
+    capacity: buffer entries C. Robust PLR held 4000; 256 here because a level's expected wait
+        between replays is C / (p S) outer steps, and with 4000 it outlasts a short run. A larger
+        buffer suits the paper's size (S = 128, 5000 outer steps).
+    min_fill: replays start once this share of the buffer is filled, so the first ones choose
+        among many scored levels, not the first batch.
+    robust: the student learns only from replayed levels (robust PLR); off: from every level.
+    deduplicate: a level equal to a buffer entry (a reference task drawn twice, two decodes
+        repaired into the same map) visits that entry instead of taking a second one (64-bit
+        fingerprints, an [S, C] comparison per step).
+    new_levels: "prior" (decoded N(0, I) latents) or "reference" (reference tasks; plr only).
+    edit_std: accel's Gaussian edit step in latent space, small enough that a child is a near
+        neighbour of its parent that is still a new level, as ACCEL's few-cell edits are.
+    """
+
+    capacity: int = 256
+    replay_prob: float = 0.5
+    min_fill: float = 0.5
+    temperature: float = 0.3
+    staleness: float = 0.3
+    score: str = "pvl"
+    robust: bool = True
+    deduplicate: bool = True
+    new_levels: str = "prior"
+    edit_std: float = 0.1
+
+    def __post_init__(self):
+        v.positive("curriculum.plr.capacity", self.capacity, integer=True)
+        for name in ("replay_prob", "min_fill", "staleness"):
+            v.in_range(f"curriculum.plr.{name}", getattr(self, name), 0.0, 1.0)
+        v.positive("curriculum.plr.temperature", self.temperature)
+        v.one_of("curriculum.plr.score", self.score, ("pvl", "max_mc"))
+        for name in ("robust", "deduplicate"):
+            v.require(isinstance(getattr(self, name), bool), f"curriculum.plr.{name}",
+                      f"must be a bool, got {getattr(self, name)!r}")
+        v.one_of("curriculum.plr.new_levels", self.new_levels, ("prior", "reference"))
+        v.positive("curriculum.plr.edit_std", self.edit_std)
 
 
 # ---- levels and their fingerprints ------------------------------------------------------------
@@ -260,19 +291,17 @@ class PLRState:
 
 
 @struct.dataclass
-class PLRProposal:
-    """One outer step, S slots: levels [S] (what runs), replay bool [S], index int32 [S] (the
-    entry a replaying slot runs), child bool [S] (accel: the slot runs a child), grounded bool
-    [S] (a reference task runs), student_mask bool [S] (the slots whose transitions the agents'
-    policies learn from), decoded, decode_repaired, decode_replaced bool [S] (the slot ran a
-    fresh decode, and how it went), teacher (gacl_plr's TeacherProposal, else None)."""
+class PLRProposal(base.Proposal):
+    """One outer step, S slots: grounded (a reference task runs) and student_mask (robust PLR:
+    the replayed slots; else every slot) as base.Proposal; levels [S] (what runs), replay bool
+    [S], index int32 [S] (the entry a replaying slot runs), child bool [S] (accel: the slot runs
+    a child), decoded, decode_repaired, decode_replaced bool [S] (the slot ran a fresh decode,
+    and how it went), teacher (gacl_plr's TeacherProposal, else None)."""
 
     levels: Levels
     replay: jax.Array
     index: jax.Array
     child: jax.Array
-    grounded: jax.Array
-    student_mask: jax.Array
     decoded: jax.Array
     decode_repaired: jax.Array
     decode_replaced: jax.Array
@@ -283,27 +312,29 @@ class PLRCurriculum:
     """plr, accel or gacl_plr (the module docstring) over `reference` [N].
 
     reference_latents [N, L]: the encoded means of the reference tasks (zeros without a VAE).
+    latent_bound: the box new latents and children are clipped to (curriculum.latent_bound).
+    edits: accel's edits on (a traced switch in the state, so plr and accel share a program).
     decode(z [S, L], key) -> (tasks [S], stats {'repaired', 'replaced': bool [S]}): the frozen
     VAE decoder (None for plr over reference tasks only). teacher: gacl_plr's
     TeacherCurriculum (it proposes the new levels), else None.
     """
 
-    def __init__(self, cfg, reference: Any, reference_latents: jax.Array, num_slots: int,
-                 decode: Callable | None = None, teacher: methods.TeacherCurriculum | None = None):
-        c = cfg.curriculum
-        v.one_of("method", cfg.method, METHODS)
-        v.require(decode is not None or (cfg.method == "plr" and c.plr_new_levels == "reference"), "method",
-                  f"{cfg.method} with curriculum.plr_new_levels={c.plr_new_levels!r} needs the VAE decoder")
-        v.require((teacher is not None) == (cfg.method == "gacl_plr"), "method",
-                  "gacl_plr, and only gacl_plr, takes a teacher")
-        self.cfg, self.reference, self.reference_latents = cfg, reference, reference_latents
+    def __init__(self, settings: PLRSettings, reference: Any, reference_latents: jax.Array, num_slots: int,
+                 latent_bound: float, edits: bool = False, decode: Callable | None = None,
+                 teacher: methods.TeacherCurriculum | None = None):
+        v.require(decode is not None or (settings.new_levels == "reference" and not edits and teacher is None),
+                  "method", f"{'gacl_plr' if teacher is not None else 'accel' if edits else 'plr'} with "
+                  f"curriculum.plr.new_levels={settings.new_levels!r} needs the VAE decoder")
+        v.require(not (edits and teacher is not None), "method", "accel's edits and gacl_plr's teacher do not combine")
+        self.settings, self.latent_bound, self.edits = settings, latent_bound, edits
+        self.reference, self.reference_latents = reference, reference_latents
         self.num_slots, self.decode, self.teacher = num_slots, decode, teacher
         self.num_reference = int(reference_latents.shape[0])
-        self.min_fill = max(1, math.ceil(c.plr_min_fill * c.plr_capacity))
+        self.min_fill = max(1, math.ceil(settings.min_fill * settings.capacity))
         self.needs_antagonist = teacher is not None
 
     def _reference_levels(self, index: jax.Array) -> Levels:
-        return Levels(methods.take(self.reference, index), self.reference_latents[index],
+        return Levels(base.take(self.reference, index), self.reference_latents[index],
                       jnp.ones(index.shape, bool))
 
     def init(self, key):
@@ -312,10 +343,9 @@ class PLRCurriculum:
         if self.teacher is not None:
             teacher = self.teacher.init(key)
             teacher = teacher.replace(switches=teacher.switches.replace(mask_grounded=jnp.asarray(True)))
-        return PLRState(buffer=empty_buffer(self._reference_levels(jnp.zeros(1, jnp.int32)),
-                                            self.cfg.curriculum.plr_capacity),
+        return PLRState(buffer=empty_buffer(self._reference_levels(jnp.zeros(1, jnp.int32)), self.settings.capacity),
                         children=jnp.zeros((self.num_slots, latent_dim), jnp.float32),
-                        has_child=jnp.zeros(self.num_slots, bool), edits=jnp.asarray(self.cfg.method == "accel"),
+                        has_child=jnp.zeros(self.num_slots, bool), edits=jnp.asarray(self.edits),
                         teacher=teacher)
 
     def _new_levels(self, state: PLRState, key: jax.Array):
@@ -332,42 +362,42 @@ class PLRCurriculum:
         if self.decode is None:
             return reference, none, none, none, none, None
         child = state.has_child & state.edits
-        prior = teacher_lib.bound_latent(self.cfg, jax.random.normal(k_prior, state.children.shape))
+        prior = teacher_lib.bound_latent(self.latent_bound, jax.random.normal(k_prior, state.children.shape))
         z = jnp.where(child[:, None], state.children, prior)
         tasks, stats = self.decode(z, k_dec)
-        decoded = jnp.ones(s, bool) if self.cfg.curriculum.plr_new_levels == "prior" else child
+        decoded = jnp.ones(s, bool) if self.settings.new_levels == "prior" else child
         levels = teacher_lib.where_grounded(~decoded, reference, Levels(tasks, z, none))
         return levels, child, decoded, stats["repaired"] & decoded, stats["replaced"] & decoded, None
 
     def propose(self, state: PLRState, key):
-        c = self.cfg.curriculum
+        c = self.settings
         k_replay, k_index, k_new = jax.random.split(key, 3)
         buffer = state.buffer
         capacity = buffer.scores.shape[0]
-        probabilities = replay_probabilities(buffer, c.plr_temperature, c.plr_staleness)
-        replay = jax.random.bernoulli(k_replay, c.plr_replay_prob, (self.num_slots,)) & (
+        probabilities = replay_probabilities(buffer, c.temperature, c.staleness)
+        replay = jax.random.bernoulli(k_replay, c.replay_prob, (self.num_slots,)) & (
             jnp.sum(buffer.filled) >= self.min_fill)
         index = jax.random.choice(k_index, capacity, (self.num_slots,),
                                   p=jnp.where(buffer.filled.any(), probabilities, 1.0 / capacity))
         new, child, decoded, repaired, replaced, tp = self._new_levels(state, k_new)
-        levels = teacher_lib.where_grounded(replay, methods.take(buffer.levels, index), new)
-        student_mask = replay if c.plr_robust else jnp.ones(self.num_slots, bool)
-        proposal = PLRProposal(levels=levels, replay=replay, index=index, child=child & ~replay,
-                               grounded=levels.is_reference, student_mask=student_mask, decoded=decoded & ~replay,
+        levels = teacher_lib.where_grounded(replay, base.take(buffer.levels, index), new)
+        student_mask = replay if c.robust else base.all_slots(self.num_slots)
+        proposal = PLRProposal(grounded=levels.is_reference, student_mask=student_mask, levels=levels, replay=replay,
+                               index=index, child=child & ~replay, decoded=decoded & ~replay,
                                decode_repaired=repaired & ~replay, decode_replaced=replaced & ~replay, teacher=tp)
         return levels.tasks, proposal
 
-    def observe(self, state: PLRState, proposal: PLRProposal, results: methods.Results, key):
-        c = self.cfg.curriculum
+    def observe(self, state: PLRState, proposal: PLRProposal, results: base.Results, key):
+        c = self.settings
         k_teacher, k_edit = jax.random.split(key)
         buffer = state.buffer
         fingerprints = fingerprint(proposal.levels.tasks)
-        visit, candidate = resolve_visits(buffer, fingerprints, proposal.replay, proposal.index, c.plr_deduplicate)
-        scores, best_return = level_scores(c.plr_score, buffer, visit, results.student)
+        visit, candidate = resolve_visits(buffer, fingerprints, proposal.replay, proposal.index, c.deduplicate)
+        scores, best_return = level_scores(c.score, buffer, visit, results.student)
         buffer, inserted = record(buffer, proposal.levels, fingerprints, visit, candidate, scores, best_return)
 
-        edit = jax.random.normal(k_edit, state.children.shape) * c.accel_edit_std
-        children = teacher_lib.bound_latent(self.cfg, proposal.levels.latents + edit)
+        edit = jax.random.normal(k_edit, state.children.shape) * c.edit_std
+        children = teacher_lib.bound_latent(self.latent_bound, proposal.levels.latents + edit)
         state = state.replace(buffer=buffer, children=children, has_child=proposal.replay & state.edits)
         metrics = {}
         if self.teacher is not None:
@@ -378,10 +408,8 @@ class PLRCurriculum:
             teacher, metrics = self.teacher.observe(state.teacher, tp, results, k_teacher)
             state = state.replace(teacher=teacher)
         else:
-            metrics["decode_repaired"] = methods._masked_mean(proposal.decode_repaired.astype(jnp.float32),
-                                                              proposal.decoded)
-            metrics["decode_replaced"] = methods._masked_mean(proposal.decode_replaced.astype(jnp.float32),
-                                                              proposal.decoded)
+            metrics["decode_repaired"] = masked_mean(proposal.decode_repaired.astype(jnp.float32), proposal.decoded)
+            metrics["decode_replaced"] = masked_mean(proposal.decode_replaced.astype(jnp.float32), proposal.decoded)
 
         def share(x):
             return jnp.mean(x.astype(jnp.float32))
@@ -391,31 +419,36 @@ class PLRCurriculum:
             "plr/child_share": share(proposal.child),
             "plr/inserted": jnp.sum(inserted).astype(jnp.float32),
             "plr/buffer_size": jnp.sum(buffer.filled).astype(jnp.float32),
-            "plr/buffer_score": methods._masked_mean(buffer.scores, buffer.filled),
+            "plr/buffer_score": masked_mean(buffer.scores, buffer.filled),
             "plr/buffer_score_max": jnp.max(jnp.where(buffer.filled, buffer.scores, -jnp.inf)),
-            "plr/buffer_staleness": methods._masked_mean(buffer.staleness.astype(jnp.float32), buffer.filled),
-            "plr/buffer_reference_share": methods._masked_mean(buffer.levels.is_reference.astype(jnp.float32),
-                                                               buffer.filled),
+            "plr/buffer_staleness": masked_mean(buffer.staleness.astype(jnp.float32), buffer.filled),
+            "plr/buffer_reference_share": masked_mean(buffer.levels.is_reference.astype(jnp.float32), buffer.filled),
         })
         return state, metrics
 
 
-def needs_vae(cfg) -> bool:
-    """Whether `cfg.method` (one of METHODS) decodes latents: all but plr over reference tasks."""
-    return not (cfg.method == "plr" and cfg.curriculum.plr_new_levels == "reference")
+# ---- the methods ------------------------------------------------------------------------------
 
 
-def make_plr_curriculum(cfg, reference: Any, num_slots: int, latent_space: tuple[Callable, jax.Array] | None,
-                        regret_fn) -> PLRCurriculum:
-    """The curriculum of `cfg.method` (one of METHODS). latent_space: (decode, reference
-    latents [N, L]) of the frozen VAE, or None where `needs_vae` is False; regret_fn: the
-    teacher's regret estimator (gacl_plr)."""
-    if latent_space is None:
+def _build(method: str, cfg, domain, vae_params, verbose: bool) -> PLRCurriculum:
+    """plr, accel or gacl_plr for `cfg` over `domain`: the frozen task VAE's latent space (none
+    for plr over reference tasks), gacl_plr's teacher proposing the new levels."""
+    settings, num_slots, reference = cfg.curriculum.plr, cfg.num_envs, domain.reference
+    common = dict(num_slots=num_slots, latent_bound=cfg.curriculum.latent_bound, edits=method == "accel")
+    if method == "plr" and settings.new_levels == "reference":
         num_reference = jax.tree.leaves(reference)[0].shape[0]
-        return PLRCurriculum(cfg, reference, jnp.zeros((num_reference, cfg.vae.latent_dim)), num_slots)
-    decode, latents = latent_space
+        return PLRCurriculum(settings, reference, jnp.zeros((num_reference, cfg.vae.latent_dim)), **common)
+    decode, latents = methods.task_vae(cfg, reference, vae_params, verbose)
     teacher = None
-    if cfg.method == "gacl_plr":
-        teacher = methods.TeacherCurriculum(cfg.replace(method="gacl"), decode, reference, latents, num_slots,
-                                            cfg.vae.latent_dim, regret_fn)
-    return PLRCurriculum(cfg, reference, latents, num_slots, decode=decode, teacher=teacher)
+    if method == "gacl_plr":
+        teacher = methods.TeacherCurriculum(cfg, "gacl", decode, reference, latents, num_slots, cfg.vae.latent_dim)
+    return PLRCurriculum(settings, reference, latents, decode=decode, teacher=teacher, **common)
+
+
+def _set_teacher_epsilon(state: PLRState, epsilon: jax.Array) -> PLRState:
+    return state.replace(teacher=methods.set_epsilon(state.teacher, epsilon))
+
+
+METHODS = (base.Method("plr", functools.partial(_build, "plr")),
+           base.Method("accel", functools.partial(_build, "accel")),
+           base.Method("gacl_plr", functools.partial(_build, "gacl_plr"), set_epsilon=_set_teacher_epsilon))

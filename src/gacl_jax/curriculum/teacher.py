@@ -24,96 +24,7 @@ from flax import struct
 
 from gacl_jax import validation as v
 from gacl_jax.agents import networks, ppo
-from gacl_jax.curriculum import regret as regret_lib
-
-
-@dataclasses.dataclass(frozen=True)
-class CurriculumConfig:
-    """The teacher's MDP, grounding and regret.
-
-    epsilon: probability that a slot runs a real reference task instead of the teacher's.
-        0.25 by default: the middle of the {0.1, 0.25, 0.5} sweep; a quarter of every batch
-        keeps the student's data anchored to the deployment distribution (the paper's
-        grounding argument) while three quarters still follow the teacher, so the teacher
-        keeps most of its samples and the curriculum most of its pull.
-    history: k, how many past (latent, return) pairs the teacher sees.
-    teacher_horizon: H_T, teacher steps per PPO update (1 = Algorithm 1 read literally). 2 by
-        default: at the paper's teacher settings and 5000 outer steps the teacher learned best
-        with it against synthetic students (experiments/teacher_check.py; figures in
-        benchmarks/RESULTS.md): smaller H_T updates more often on fewer samples, larger fewer times.
-    regret: the estimator's name (regret.ESTIMATORS).
-    latent_bound: the teacher's latent is clipped to the box [-latent_bound, latent_bound]^L
-        around the VAE prior N(0, I) (per coordinate: 3 prior standard deviations hold 99.7%
-        of the prior in any dimension, which a ball of fixed radius does not). The buffer
-        stores the raw sample and its log-prob; only the task sees the clipped one.
-    teacher_network: "mlp" (ActorCritic over the flattened window) or "gru" (a GRU reads the
-        window oldest to newest; an ActorCritic head reads its last state).
-    teacher_gru_size: the GRU's state size.
-    teacher_mask_grounded: drop grounded slots from the teacher's policy loss (on by default:
-        their task was not the teacher's action, so their regret says nothing of the sampled
-        latent stored in the buffer); the critic still learns from them, since grounding is part
-        of the teacher's environment.
-    adaptive_epsilon: adapt epsilon by `adapt_epsilon`'s rule, epsilon_rate per outer step,
-        within [epsilon_min, epsilon_max].
-    plr_*, accel_*: the level buffer of plr, accel and gacl_plr (curriculum/plr.py documents
-        each and its default): plr_capacity levels, replay probability plr_replay_prob once
-        plr_min_fill of the buffer is filled, rank temperature plr_temperature (beta), staleness
-        weight plr_staleness (rho), score plr_score ("pvl" or "max_mc"), plr_robust (the
-        student learns only from replayed levels), plr_deduplicate, plr_new_levels ("prior" or
-        "reference"), accel_edit_std (ACCEL's Gaussian edit step in latent space).
-    """
-
-    epsilon: float = 0.25
-    history: int = 1
-    teacher_horizon: int = 2
-    regret: str = "flexible"
-    latent_bound: float = 3.0
-    teacher_network: str = "mlp"
-    teacher_gru_size: int = 64
-    teacher_mask_grounded: bool = True
-    adaptive_epsilon: bool = False
-    epsilon_min: float = 0.05
-    epsilon_max: float = 0.75
-    epsilon_rate: float = 0.01
-    plr_capacity: int = 256
-    plr_replay_prob: float = 0.5
-    plr_min_fill: float = 0.5
-    plr_temperature: float = 0.3
-    plr_staleness: float = 0.3
-    plr_score: str = "pvl"
-    plr_robust: bool = True
-    plr_deduplicate: bool = True
-    plr_new_levels: str = "prior"
-    accel_edit_std: float = 0.1
-
-    def __post_init__(self):
-        v.in_range("curriculum.epsilon", self.epsilon, 0.0, 1.0)
-        v.positive("curriculum.history", self.history, integer=True)
-        v.positive("curriculum.teacher_horizon", self.teacher_horizon, integer=True)
-        v.one_of("curriculum.regret", self.regret, tuple(regret_lib.ESTIMATORS))
-        v.positive("curriculum.latent_bound", self.latent_bound)
-        v.one_of("curriculum.teacher_network", self.teacher_network, ("mlp", "gru"))
-        v.positive("curriculum.teacher_gru_size", self.teacher_gru_size, integer=True)
-        for name in ("teacher_mask_grounded", "adaptive_epsilon"):
-            v.require(isinstance(getattr(self, name), bool), f"curriculum.{name}",
-                      f"must be a bool, got {getattr(self, name)!r}")
-        # epsilon_min > 0: the rule keeps epsilon = 0 at 0 (methods without grounding).
-        v.in_range("curriculum.epsilon_min", self.epsilon_min, 0.0, 1.0)
-        v.require(self.epsilon_min > 0, "curriculum.epsilon_min", f"must be > 0, got {self.epsilon_min!r}")
-        v.in_range("curriculum.epsilon_max", self.epsilon_max, self.epsilon_min, 1.0)
-        v.positive("curriculum.epsilon_rate", self.epsilon_rate)
-        if self.adaptive_epsilon:
-            v.in_range("curriculum.epsilon", self.epsilon, self.epsilon_min, self.epsilon_max)
-        v.positive("curriculum.plr_capacity", self.plr_capacity, integer=True)
-        for name in ("plr_replay_prob", "plr_min_fill", "plr_staleness"):
-            v.in_range(f"curriculum.{name}", getattr(self, name), 0.0, 1.0)
-        v.positive("curriculum.plr_temperature", self.plr_temperature)
-        v.one_of("curriculum.plr_score", self.plr_score, ("pvl", "max_mc"))
-        for name in ("plr_robust", "plr_deduplicate"):
-            v.require(isinstance(getattr(self, name), bool), f"curriculum.{name}",
-                      f"must be a bool, got {getattr(self, name)!r}")
-        v.one_of("curriculum.plr_new_levels", self.plr_new_levels, ("prior", "reference"))
-        v.positive("curriculum.accel_edit_std", self.accel_edit_std)
+from gacl_jax.jaxutil import at_most_once
 
 
 # ---- which method: traced switches ------------------------------------------------------------
@@ -140,15 +51,16 @@ _METHODS = {
     "paired": (("noise_input", "episodic"), False),
 }
 TEACHER_METHODS = tuple(_METHODS)
+TEACHER_GROUNDS = {method: grounds for method, (_, grounds) in _METHODS.items()}  # method -> grounds with epsilon
 
 
-def teacher_switches(cfg) -> tuple[TeacherSwitches, bool]:
-    """(switches, whether the method grounds) for `cfg.method`, one of TEACHER_METHODS."""
-    v.one_of("method", cfg.method, TEACHER_METHODS)
-    on, grounds = _METHODS[cfg.method]
+def teacher_switches(method: str, mask_grounded: bool) -> TeacherSwitches:
+    """The switches of `method` (one of TEACHER_METHODS), with curriculum.teacher_mask_grounded."""
+    v.one_of("method", method, TEACHER_METHODS)
+    on, _ = _METHODS[method]
     flags = {f.name: jnp.asarray(f.name in on) for f in dataclasses.fields(TeacherSwitches)}
-    flags["mask_grounded"] = jnp.asarray(cfg.curriculum.teacher_mask_grounded)
-    return TeacherSwitches(**flags), grounds
+    flags["mask_grounded"] = jnp.asarray(mask_grounded)
+    return TeacherSwitches(**flags)
 
 
 # ---- the state history: a functional ring buffer ---------------------------------------------
@@ -311,15 +223,18 @@ def action_size(ts: TeacherState) -> int:
     return ts.history.latents.shape[-1]
 
 
-def init_teacher(cfg, key: jax.Array, num_slots: int, action_dim: int | None = None) -> TeacherState:
-    """A fresh teacher for `cfg.method` (one of TEACHER_METHODS) over `num_slots` slots, acting
-    in [action_dim] (default: the VAE latent, cfg.vae.latent_dim; PAIRED writes tasks directly)."""
+def init_teacher(cfg, key: jax.Array, num_slots: int, action_dim: int | None = None,
+                 method: str | None = None) -> TeacherState:
+    """A fresh teacher of `method` (one of TEACHER_METHODS; default cfg.method) over `num_slots`
+    slots, acting in [action_dim] (default: the VAE latent, cfg.vae.latent_dim; PAIRED writes
+    tasks directly). A method built on a teacher names it (gacl_plr's is gacl's)."""
+    method = cfg.method if method is None else method
     v.positive("num_slots", num_slots, integer=True)
     action_dim = cfg.vae.latent_dim if action_dim is None else action_dim
     v.positive("action_dim", action_dim, integer=True)
     c = cfg.curriculum
     ppo.check_batch(cfg.teacher, c.teacher_horizon, num_slots, "teacher")
-    switches, grounds = teacher_switches(cfg)
+    switches = teacher_switches(method, c.teacher_mask_grounded)
     agent_key, obs_key = jax.random.split(key)
     history = empty_history(num_slots, c.history, action_dim)
     obs_size = observation_size(cfg, action_dim)
@@ -328,19 +243,20 @@ def init_teacher(cfg, key: jax.Array, num_slots: int, action_dim: int | None = N
         history=history,
         buffer=empty_buffer(c.teacher_horizon, num_slots, obs_size, action_dim),
         last_obs=teacher_observation(history, switches, obs_key),
-        epsilon=jnp.asarray(c.epsilon if grounds else 0.0, jnp.float32),
+        epsilon=jnp.asarray(c.epsilon if TEACHER_GROUNDS[method] else 0.0, jnp.float32),
         switches=switches)
 
 
-def bound_latent(cfg, z: jax.Array) -> jax.Array:
-    """Clip z [..., L] to the box [-latent_bound, latent_bound]^L around the prior."""
-    return jnp.clip(z, -cfg.curriculum.latent_bound, cfg.curriculum.latent_bound)
+def bound_latent(bound: float, z: jax.Array) -> jax.Array:
+    """Clip z [..., L] to the box [-bound, bound]^L around the prior (curriculum.latent_bound)."""
+    return jnp.clip(z, -bound, bound)
 
 
 def propose(cfg, ts: TeacherState, key: jax.Array) -> Proposal:
     """Sample the teacher's latents for every slot from its policy at ts.last_obs."""
     z_raw, log_prob, value = ppo.act(cfg.teacher, teacher_network(cfg, action_size(ts)), ts.agent, ts.last_obs, key)
-    return Proposal(obs=ts.last_obs, z_raw=z_raw, z=bound_latent(cfg, z_raw), log_prob=log_prob, value=value)
+    return Proposal(obs=ts.last_obs, z_raw=z_raw, z=bound_latent(cfg.curriculum.latent_bound, z_raw), log_prob=log_prob,
+                    value=value)
 
 
 def ground(key: jax.Array, epsilon: jax.Array, num_slots: int) -> jax.Array:
@@ -387,11 +303,10 @@ def maybe_update(cfg, ts: TeacherState, key: jax.Array) -> tuple[TeacherState, d
     ts.last_obs, the newest state) and an empty buffer; otherwise nothing. Returns (ts,
     metrics): ppo.update's metrics (zeros when skipped) and `updated` (float32 [] 0/1).
 
-    The update sits in a while loop that runs at most once, not in a cond: under vmap (seeds,
-    sweeps) a cond whose predicate is batched computes both branches, so every outer step would
-    pay the H_T-step update; the loop runs only when some batch member's buffer is full (the
-    members step in lockstep, so 1 in H_T steps). Its body reads the state through the loop's
-    carry, so XLA cannot hoist it out of the loop."""
+    The update runs through `jaxutil.at_most_once`, not a cond: under vmap (seeds, sweeps) a
+    cond whose predicate is batched computes both branches, so every outer step would pay the
+    update; this runs it only when some batch member's buffer is full (the members step in
+    lockstep, so 1 in H_T steps)."""
     network = teacher_network(cfg, action_size(ts))
 
     def update(ts):
@@ -401,13 +316,9 @@ def maybe_update(cfg, ts: TeacherState, key: jax.Array) -> tuple[TeacherState, d
                                     policy_mask=policy_mask)
         return ts.replace(agent=agent, buffer=ts.buffer.replace(index=jnp.zeros((), jnp.int32))), metrics
 
-    def once(carry):
-        _, ts, _ = carry
-        return (jnp.bool_(False), *update(ts))
-
     skipped = jax.tree.map(lambda m: jnp.zeros(m.shape, m.dtype), jax.eval_shape(update, ts)[1])
     full = ts.buffer.index == ts.buffer.grounded.shape[0]
-    _, ts, metrics = jax.lax.while_loop(lambda carry: carry[0], once, (full, ts, skipped))
+    ts, metrics = at_most_once(full, lambda carry: update(carry[0]), (ts, skipped))
     return ts, {**metrics, "updated": full.astype(jnp.float32)}
 
 
@@ -422,8 +333,9 @@ def policy_summary(cfg, ts: TeacherState) -> dict:
             "policy_mean_norm": jnp.linalg.norm(jnp.mean(dist.mean(), axis=0))}
 
 
-def adapt_epsilon(cfg, epsilon: jax.Array, ref_return: jax.Array, teacher_return: jax.Array) -> jax.Array:
-    """The next grounding probability (float32 []), when cfg.curriculum.adaptive_epsilon.
+def adapt_epsilon(c, epsilon: jax.Array, ref_return: jax.Array, teacher_return: jax.Array) -> jax.Array:
+    """The next grounding probability (float32 []) under the CurriculumConfig `c`: epsilon itself
+    unless c.adaptive_epsilon.
 
     Rule: epsilon += epsilon_rate * (teacher_return - ref_return), clipped to [epsilon_min,
     epsilon_max], where both are the student's mean normalised returns this outer step on
@@ -432,9 +344,8 @@ def adapt_epsilon(cfg, epsilon: jax.Array, ref_return: jax.Array, teacher_return
     tasks hands more slots to the teacher. A non-finite gap (e.g. no grounded slot this step, a
     mean over none) leaves epsilon as it is, and epsilon = 0 stays 0 (methods that never ground).
     """
-    if not cfg.curriculum.adaptive_epsilon:
+    if not c.adaptive_epsilon:
         return epsilon
-    c = cfg.curriculum
     gap = teacher_return - ref_return
     adapted = jnp.clip(epsilon + c.epsilon_rate * gap, c.epsilon_min, c.epsilon_max)
     return jnp.where(jnp.isfinite(gap) & (epsilon > 0), adapted, epsilon).astype(jnp.float32)
