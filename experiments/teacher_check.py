@@ -3,6 +3,7 @@
     python experiments/teacher_check.py --horizons 1 2 4 8 16 --steps 5000 --out results/teacher_check
     python experiments/teacher_check.py --legacy     # adds the old defaults (no return normalisation,
                                                      # grounded slots in the policy loss, H_T = 16)
+    python experiments/teacher_check.py --students shared --regret-noise 1.0   # the real env's case
 
 A stand-in for the student and antagonist rollouts that costs nothing, so the teacher's own
 learning can be measured over the paper's 5000 outer steps on a CPU. Each of the S task slots
@@ -18,6 +19,12 @@ so the regret of slot s peaks at a difficulty just above c_s (its "zone"), and t
 achievable regret grows with c_s: the value of a teacher state depends on the student behind
 it, which the state reveals through (latent, return). With probability epsilon a slot runs a
 reference task instead (a fixed set of N(0, I) latents), as GACL grounds.
+
+`--students shared` gives every slot the same competence (0.35): the best task is then the same
+everywhere and a state's value no longer depends on the slot, which is the real env's case (the
+slots train one student); the critic can then explain little of the returns' spread however
+well the policy learns. `--regret-noise` adds N(0, sigma^2) to the regret the teacher sees (the
+real env's regret is an estimate from one rollout per agent); the metrics use the noiseless one.
 
 Measured per outer step: the teacher slots' regret as a share of each slot's best achievable
 regret (`efficiency`), the share of teacher tasks within 0.1 of the best difficulty (`in_zone`),
@@ -76,28 +83,40 @@ def teacher_config(horizon: int, legacy: bool = False, num_slots: int = 128, eps
     return cfg.replace(teacher=teacher, curriculum=curriculum)
 
 
-def make_run(cfg, num_steps: int):
-    """A jittable key -> per-step metrics of `num_steps` teacher steps against synthetic students."""
+SHARED_COMPETENCE = 0.35  # --students shared: the middle of the varied students' range
+
+
+def make_run(cfg, num_steps: int, students: str = "varied", regret_noise: float = 0.0):
+    """A jittable key -> per-step metrics of `num_steps` teacher steps against synthetic students
+    ("varied": c_s ~ U(0.1, 0.6) per slot; "shared": every slot c = SHARED_COMPETENCE); the
+    teacher sees the regret plus N(0, regret_noise^2)."""
     from gacl_jax.curriculum import teacher as T
 
+    if students not in ("varied", "shared"):
+        raise ValueError(f"students must be 'varied' or 'shared', got {students!r}")
+    if not regret_noise >= 0:
+        raise ValueError(f"regret_noise must be >= 0, got {regret_noise!r}")
     num_slots, latent = cfg.num_envs, cfg.vae.latent_dim
 
     def run(key):
         k_init, k_comp, k_ref, k_loop = jax.random.split(key, 4)
         competence = jax.random.uniform(k_comp, (num_slots,), minval=0.1, maxval=0.6)
+        if students == "shared":
+            competence = jnp.full((num_slots,), SHARED_COMPETENCE)
         best_d, best_regret = best_difficulty(competence)
         reference = jax.random.normal(k_ref, (NUM_REFERENCE, latent))
         ts = T.init_teacher(cfg, k_init, num_slots)
 
         def step(ts, key):
-            k_prop, k_ground, k_ref_index, k_obs, k_upd = jax.random.split(key, 5)
+            k_prop, k_ground, k_ref_index, k_obs, k_upd, k_noise = jax.random.split(key, 6)
             proposal = T.propose(cfg, ts, k_prop)
             grounded = T.ground(k_ground, ts.epsilon, num_slots)
             ref = reference[T.reference_indices(k_ref_index, num_slots, NUM_REFERENCE)]
             z = T.where_grounded(grounded, ref, proposal.z)
             d = difficulty(z)
             regret, student = outcomes(d, competence)
-            ts = T.observe(cfg, ts, proposal, regret, z, student, grounded, k_obs)
+            seen = regret + regret_noise * jax.random.normal(k_noise, regret.shape)
+            ts = T.observe(cfg, ts, proposal, seen, z, student, grounded, k_obs)
             ts, m = T.maybe_update(cfg, ts, k_upd)
             own = (~grounded).astype(jnp.float32)
             share = jnp.maximum(own.sum(), 1.0)
@@ -160,6 +179,10 @@ def main(argv=None) -> int:
     p.add_argument("--slots", type=cli.positive_int, default=128, help="task slots (the paper's 128 envs)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--legacy", action="store_true", help="also run the old defaults at H_T = 16")
+    p.add_argument("--students", choices=("varied", "shared"), default="varied",
+                   help="a competence per slot (varied) or one for all (shared: the real env's case)")
+    p.add_argument("--regret-noise", type=cli.non_negative_float, default=0.0,
+                   help="std of the Gaussian noise on the regret the teacher sees")
     p.add_argument("--out", default=None, help="folder for teacher_check.json and teacher_check.png")
     args = p.parse_args(argv)
     settings = [(f"H_T={h}", teacher_config(h, num_slots=args.slots)) for h in args.horizons]
@@ -169,7 +192,7 @@ def main(argv=None) -> int:
     print(f"{'setting':>14} {'updates':>7} {'efficiency':>17} {'in zone':>13} {'expl. var.':>13} "
           f"{'entropy':>15}   (first tenth -> last tenth)")
     for name, cfg in settings:
-        metrics = jax.device_get(jax.jit(make_run(cfg, args.steps))(jax.random.key(args.seed)))
+        metrics = jax.device_get(jax.jit(make_run(cfg, args.steps, args.students, args.regret_noise))(jax.random.key(args.seed)))
         s = rows[name] = summarise(metrics)
         curves[name] = metrics
         print(f"{name:>14} {s['updates']:7d} {s['efficiency_first']:8.3f}->{s['efficiency_last']:.3f} "

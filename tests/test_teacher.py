@@ -434,3 +434,16 @@ def test_teacher_check_script_writes_its_table_and_figure(tmp_path, capsys):
     results = json.loads((tmp_path / "teacher_check.json").read_text())["results"]
     assert set(results) == {"H_T=2"} and results["H_T=2"]["updates"] == 4
     assert (tmp_path / "teacher_check.png").stat().st_size > 0 and "H_T=2" in capsys.readouterr().out
+
+
+def test_teacher_check_regret_noise_reaches_the_teacher_not_the_metrics():
+    check = scripts.load("teacher_check")
+    cfg = check.teacher_config(2, num_slots=8)
+    clean, noisy = (jax.device_get(jax.jit(check.make_run(cfg, 2, "shared", noise))(jax.random.key(3)))
+                    for noise in (0.0, 5.0))
+    np.testing.assert_array_equal(clean["regret"], noisy["regret"])  # the same tasks, scored without noise
+    assert clean["updated"][1] == 1 and clean["value_loss"][1] != noisy["value_loss"][1]  # the critic saw it
+    with pytest.raises(ValueError, match="students"):
+        check.make_run(cfg, 2, "mixed")
+    with pytest.raises(ValueError, match="regret_noise"):
+        check.make_run(cfg, 2, "shared", -1.0)
