@@ -11,6 +11,7 @@ from hypothesis import strategies as st
 
 import gacl_jax as gj
 from gacl_jax.envs import lidar, navigation
+from gacl_jax.tasks import barn
 
 MAPS = (0, 50, 120, 199, 249)  # indices into the real BARN file
 TOLERANCE = 0.01  # metres
@@ -156,25 +157,28 @@ def test_real_maps_fit_the_default_budget(world):
 
 @settings(max_examples=8, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(which=st.integers(0, 249), seed=st.integers(0, 2**31 - 1))
-def test_scan_reads_every_valid_row_wherever_it_sits(world, which, seed):
-    """The scan stops after the last chunk that holds a valid row: shuffling a scene's rows (valid
-    ones now behind padding, in late chunks) gives the same ranges as the compact scene."""
-    env, scenes, _, scan = world
+def test_both_scans_read_every_valid_row_wherever_it_sits(world, spans_and_reference, which, seed):
+    """The reference stops after the last chunk that holds a valid row, `scan` takes rows by the
+    segments' beam intervals: shuffling a scene's rows (valid ones now behind padding, in late
+    chunks) gives both the same ranges as the compact scene."""
+    scenes = world[1]
     scene = jax.tree.map(lambda a: a[which], scenes)
     order = jnp.asarray(np.random.default_rng(seed).permutation(scene.kind.shape[0]))
     shuffled = scene.replace(**{f: getattr(scene, f)[order] for f in ("kind", "offset", "lo", "hi", "valid")})
     pose = jnp.array([0.3 + 3.9 * (seed % 97) / 97, 0.5 + 3.5 * (seed % 89) / 89, seed % 628 / 100.0])
-    np.testing.assert_array_equal(np.asarray(scan(shuffled, pose)), np.asarray(scan(scene, pose)))
+    for scan in spans_and_reference:
+        np.testing.assert_array_equal(np.asarray(scan(shuffled, pose)), np.asarray(scan(scene, pose)))
 
 
 def _while_loops(scene) -> int:
-    jaxpr = jax.make_jaxpr(lidar.scan)(scene, jnp.zeros(3))
+    jaxpr = jax.make_jaxpr(lidar.scan_reference)(scene, jnp.zeros(3))
     return str(jaxpr).count("while[")
 
 
-def test_the_scans_first_chunks_need_no_data_dependent_loop(world):
-    """The first HEAD_CHUNKS chunks run as a fixed-length loop (no host sync per iteration on a
-    GPU); only a budget beyond them adds the early-exit while loop, and both give the same ranges."""
+def test_the_reference_scans_first_chunks_need_no_data_dependent_loop(world):
+    """The reference's first HEAD_CHUNKS chunks run as a fixed-length loop (no host sync per
+    iteration on a GPU); only a budget beyond them adds the early-exit while loop, and both give
+    the same ranges."""
     scene = jax.tree.map(lambda a: a[0], world[1])
     head = lidar.HEAD_CHUNKS * lidar.SEGMENT_CHUNK
     assert scene.kind.shape[0] > head, "the default budget must exceed the head for this test"
@@ -182,7 +186,155 @@ def test_the_scans_first_chunks_need_no_data_dependent_loop(world):
     assert int(scene.valid[head:].sum()) == 0
     assert _while_loops(within) == 0 and _while_loops(scene) == 1
     pose = jnp.array([1.0, 2.0, 0.3])
-    np.testing.assert_array_equal(np.asarray(lidar.scan(within, pose)), np.asarray(lidar.scan(scene, pose)))
+    np.testing.assert_array_equal(np.asarray(lidar.scan_reference(within, pose)),
+                                  np.asarray(lidar.scan_reference(scene, pose)))
+
+
+# ---- the fast scan against the brute-force reference ---------------------------------------
+
+EQUAL = 1e-5  # metres: |scan - scan_reference| on every beam that does not graze a segment end
+POSES_PER_EXAMPLE = 64
+SCENE_FIELDS = ("kind", "offset", "lo", "hi", "valid")
+
+
+@pytest.fixture(scope="module")
+def spans_and_reference():
+    """jit(lidar.scan), jit(lidar.scan_reference): one pose, max_range static."""
+    return tuple(jax.jit(s, static_argnames="max_range") for s in (lidar.scan, lidar.scan_reference))
+
+
+@pytest.fixture(scope="module")
+def batched_scans():
+    """max_range -> (vmapped scan, vmapped scan_reference), jitted once per range."""
+    cache = {}
+
+    def get(max_range):
+        if max_range not in cache:
+            cache[max_range] = tuple(jax.jit(jax.vmap(functools.partial(s, max_range=max_range)))
+                                     for s in (lidar.scan, lidar.scan_reference))
+        return cache[max_range]
+
+    return get
+
+
+def random_poses(rng, n):
+    """float32 [n, 3]: over the corridor, the field, past it and around the walls; a quarter of
+    the headings wound up to +-1000 turns (the env never wraps its yaw)."""
+    poses = np.stack([rng.uniform(-5.4, 9.0, n), rng.uniform(-0.8, 5.3, n), rng.uniform(-np.pi, np.pi, n)], -1)
+    poses[: n // 4, 2] *= rng.choice([10.0, 1000.0], n // 4)
+    return poses.astype(np.float32)
+
+
+def assert_scans_agree(batched_scans, scenes, poses, max_range):
+    """`scan` equals `scan_reference` within EQUAL at every pose, on every beam but those that pass
+    within 1e-4 m of a segment end before their hit (there, as for mj_ray, hit or miss is the
+    rounding's: the two scans' programs may round a grazing pair differently); returns the
+    largest error seen."""
+    spans, reference = batched_scans(max_range)
+    ours, ref = np.asarray(spans(scenes, poses)), np.asarray(reference(scenes, poses))
+    assert ours.shape == ref.shape == (len(poses), lidar.NUM_BEAMS) and ours.dtype == np.float32
+    worst = 0.0
+    for i in range(len(poses)):
+        err = np.abs(ours[i] - ref[i])
+        if err.max() > EQUAL:
+            scene = jax.tree.map(lambda a: a[i], scenes)
+            graze = grazes(scene, np.asarray(poses[i, :2], np.float64), float(poses[i, 2]), ref[i])
+            assert graze.mean() < 0.05
+            err = np.where(graze, 0.0, err)
+            k = err.argmax()
+            assert err[k] <= EQUAL, f"pose {poses[i]}, beam {k}: scan {ours[i, k]:.6f} m, reference {ref[i, k]:.6f} m"
+        worst = max(worst, float(err.max()))
+    return worst
+
+
+@pytest.fixture(scope="module")
+def clear_of(world):
+    """jit(vmap(high, scene, pose) -> chassis clearance), the env's collision test."""
+    return jax.jit(jax.vmap(world[0].chassis_clearance))
+
+
+@settings(max_examples=12, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(seed=st.integers(0, 2 ** 31 - 1), far=st.booleans())
+def test_scan_equals_the_reference_on_real_maps(world, batched_scans, clear_of, barn_real, seed, far):
+    """On the 250 real maps, at random collision-free poses of the robot (chassis clear of every
+    obstacle) in the corridor, the field and past it, with the env's range and a 30 m one."""
+    env, scenes = world[0], world[1]
+    rng = np.random.default_rng(seed)
+    which = rng.integers(0, 250, POSES_PER_EXAMPLE)
+    picked = jax.tree.map(lambda a: a[which], scenes)
+    poses = random_poses(rng, POSES_PER_EXAMPLE)
+    high = jax.vmap(env.hfield_high)(jnp.asarray(barn_real["grids"][which]))
+    free = np.asarray(clear_of(high, picked, jnp.asarray(poses))) > 0
+    assert free.sum() >= POSES_PER_EXAMPLE // 2
+    # the rest is moved onto a free pose of the same batch, keeping the batch's shape
+    poses = np.where(free[:, None], poses, poses[np.flatnonzero(free)[0]])
+    assert_scans_agree(batched_scans, picked, jnp.asarray(poses), 30.0 if far else env.config.lidar_range)
+
+
+@pytest.fixture(scope="module")
+def generated_scenes(world):
+    """Scenes of 48 maps of the env's generator and 16 i.i.d. random maps up to 50 % obstacles
+    (denser than any real map: more segments, more rows per scan)."""
+    env = world[0]
+    grids = jnp.concatenate([barn.generate(jax.random.key(0), 48, env.barn_config, return_grids=True),
+                             barn.random_grids(jax.random.key(1), 16, max_density=0.5)])
+    return jax.jit(jax.vmap(env.scene))(grids)
+
+
+@settings(max_examples=12, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(seed=st.integers(0, 2 ** 31 - 1), far=st.booleans())
+def test_scan_equals_the_reference_on_generated_maps_anywhere(generated_scenes, batched_scans, seed, far):
+    """On generated and random maps, at any pose: inside obstacles, on and near segments too
+    (`scan` is exact there as well, not only where the robot can be)."""
+    rng = np.random.default_rng(seed)
+    order = rng.permutation(POSES_PER_EXAMPLE)
+    picked = jax.tree.map(lambda a: a[order], generated_scenes)
+    poses = random_poses(rng, POSES_PER_EXAMPLE)
+    # a few poses exactly on a segment or its end
+    ends = np.asarray(picked.endpoints())[np.arange(8), rng.integers(0, 100, 8)]
+    poses[:8, :2] = np.where(rng.random((8, 1)) < 0.5, ends[:, :2], 0.5 * (ends[:, :2] + ends[:, 2:]))
+    assert_scans_agree(batched_scans, picked, jnp.asarray(poses), 30.0 if far else 5.0)
+
+
+@jax.jit
+def _hits_outside_spans(scene, pose):
+    """bool [NUM_BEAMS, N]: beam-segment pairs that hit by the reference's pair test (all 720 x N
+    pairs, nearest or occluded) but lie outside the segment's beam runs of `_beam_spans`."""
+    first, count = lidar._beam_spans(scene, pose, 30.0)
+    hits = jnp.isfinite(lidar._hit_distances(lidar._beam_table(pose)[:, None, :], (pose[0], pose[1]),
+                                             *(getattr(scene, f)[None, :] for f in SCENE_FIELDS)))
+    n = scene.kind.shape[0]
+    beam = jnp.arange(lidar.NUM_BEAMS)[:, None]
+    covered = ((beam >= first[:n]) & (beam < first[:n] + count[:n])) | ((beam >= first[n:]) & (beam < first[n:] + count[n:]))
+    return hits & ~covered
+
+
+@settings(max_examples=10, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(which=st.integers(0, 249), seed=st.integers(0, 2 ** 31 - 1))
+def test_beam_spans_hold_every_hit_of_the_brute_force(world, which, seed):
+    """Every beam-segment pair that hits, nearest or occluded, lies in that segment's beam runs:
+    `scan` cannot drop a hit, whatever the pose (random over the world, on real maps)."""
+    scene = jax.tree.map(lambda a: a[which], world[1])
+    for pose in random_poses(np.random.default_rng(seed), 4):
+        outside = np.asarray(_hits_outside_spans(scene, jnp.asarray(pose)))
+        assert not outside.any(), f"pose {pose}: (beam, segment) {np.argwhere(outside)[:5].tolist()}"
+
+
+def test_scan_runs_further_row_chunks_when_a_pose_needs_them(world, batched_scans):
+    """A checkerboard field (3307 segments, all in the budget) needs more rows than the fixed
+    head of HEAD_ROW_CHUNKS chunks: the while loop takes the rest, and the ranges still equal
+    the reference's."""
+    env = world[0]
+    checker = jnp.asarray(np.indices((30, 30)).sum(0) % 2, jnp.uint8)
+    section = jax.jit(functools.partial(lidar.hfield_cross_section, origin=env.layout.origin,
+                                        spacing=env.layout.spacing, max_segments=3328))
+    scene = section(env.hfield_high(checker))
+    assert int(scene.dropped) == 0
+    poses = jnp.asarray(random_poses(np.random.default_rng(0), 4))
+    rows = jax.vmap(lambda p: jnp.sum((lidar._beam_spans(scene, p, 5.0)[1] + lidar.SPAN - 1) // lidar.SPAN))(poses)
+    assert int(rows.max()) > lidar.HEAD_ROW_CHUNKS * lidar.ROW_CHUNK
+    scenes = jax.tree.map(lambda a: jnp.broadcast_to(a, (4,) + a.shape), scene)
+    assert_scans_agree(batched_scans, scenes, poses, 5.0)
 
 
 def segment_distance_reference(p0, p1, q0, q1):

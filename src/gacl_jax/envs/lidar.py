@@ -212,42 +212,54 @@ def clearance(scene: Scene, p0: jax.Array, p1: jax.Array, radius: float) -> jax.
     return (jnp.sqrt(jnp.min(squared)) - radius).astype(jnp.float32)
 
 
-def scan(scene: Scene, pose: jax.Array, max_range: float = DEFAULT_RANGE) -> jax.Array:
-    """Ranges of the 720 beams from `pose` (float32 [3]: x, y, yaw), clipped at `max_range`.
+def _beam_table(pose: jax.Array) -> jax.Array:
+    """float32 [NUM_BEAMS, 5]: per beam (dx, dy, 1 / dy, 1 / dx, 1 / (dx - dy)) at `pose`'s yaw,
+    the reciprocals NaN for a beam parallel to the kind's lines (no hit): what a beam-segment
+    test needs of the beam, computed once per scan (both scans use the same values)."""
+    angles = pose[2] + jnp.asarray(BEAM_ANGLES)
+    dx, dy = jnp.cos(angles), jnp.sin(angles)
 
-    Returns float32 [NUM_BEAMS] in metres, beam k at yaw + BEAM_ANGLES[k]. Vectorised over
-    beams x segments: a beam meets a segment's line at t = (offset - the origin's normal
-    coordinate) / (the direction's normal coordinate), with the reciprocals computed per beam
-    and kind, so a beam-segment pair costs a few selects, a multiply, a fused multiply-add and
-    compares (no division, no gather). Segments are taken SEGMENT_CHUNK at a time with a
-    running minimum, which keeps the intermediate at [NUM_BEAMS, SEGMENT_CHUNK]: the first
-    HEAD_CHUNKS always (a fixed-length scan), the rest in a `lax.while_loop` that stops after
-    the last chunk holding a valid segment (a batch under vmap runs as many as its most
-    cluttered scene needs, not the whole budget: real maps use 77-435 of the default 768).
-    Every valid row is scanned wherever it sits; the saving comes from the valid rows coming
-    first, as `hfield_cross_section` (and the nav env's union of the fixed corridor with it)
-    gives them.
+    def reciprocal(x):
+        return jnp.where(x != 0, 1.0 / jnp.where(x != 0, x, 1.0), jnp.nan)
+
+    return jnp.stack([dx, dy, reciprocal(dy), reciprocal(dx), reciprocal(dx - dy)], axis=-1)
+
+
+def _hit_distances(beams: jax.Array, origin: tuple, kind, offset, lo, hi, valid) -> jax.Array:
+    """float32: distance along each beam to each segment, inf where it misses, broadcast over
+    beams (`beams`: _beam_table rows, [..., 5]) against segments (the rest, broadcastable). A
+    beam meets a segment's line at t = (offset - the origin's normal coordinate) x (the
+    reciprocal of the direction's normal coordinate): a few selects, a multiply, a fused
+    multiply-add and compares per pair (no division)."""
+    ox, oy = origin
+    dx, dy, inverse_h, inverse_v, inverse_d = (beams[..., i] for i in range(5))
+    horizontal, vertical = kind == HORIZONTAL, kind == VERTICAL
+    to_line = offset - jnp.where(horizontal, oy, jnp.where(vertical, ox, ox - oy))
+    along_origin = jnp.where(vertical, oy, ox)
+    t = to_line * jnp.where(horizontal, inverse_h, jnp.where(vertical, inverse_v, inverse_d))
+    along = along_origin + t * jnp.where(vertical, dy, dx)
+    hit = valid & (t >= 0) & (along >= lo - ENDPOINT_SLACK) & (along <= hi + ENDPOINT_SLACK)
+    return jnp.where(hit, t, jnp.inf)
+
+
+def scan_reference(scene: Scene, pose: jax.Array, max_range: float = DEFAULT_RANGE) -> jax.Array:
+    """`scan` by brute force: every beam against every segment of the scene. The reference the
+    tests hold `scan` to, and the benchmarks' baseline (NavEnvConfig.lidar_scan="reference").
+
+    Same contract as `scan`. Vectorised over beams x segments, SEGMENT_CHUNK segments at a time
+    with a running minimum, which keeps the intermediate at [NUM_BEAMS, SEGMENT_CHUNK]: the
+    first HEAD_CHUNKS always (a fixed-length loop), the rest in a `lax.while_loop` that stops
+    after the last chunk holding a valid segment (a batch under vmap runs as many as its most
+    cluttered scene needs, not the whole budget). Every valid row is scanned wherever it sits;
+    the saving comes from the valid rows coming first, as `hfield_cross_section` (and the nav
+    env's union of the fixed corridor with it) gives them.
     """
     chex.assert_shape(pose, (3,))
     pose = jnp.asarray(pose, jnp.float32)
-    ox, oy = pose[0], pose[1]
-    angles = pose[2] + jnp.asarray(BEAM_ANGLES)
-    dx, dy = jnp.cos(angles)[:, None], jnp.sin(angles)[:, None]  # [B, 1]
-
-    def reciprocal(x):  # NaN for a beam parallel to the kind's lines: no hit
-        return jnp.where(x != 0, 1.0 / jnp.where(x != 0, x, 1.0), jnp.nan)
-
-    inverse_h, inverse_v, inverse_d = reciprocal(dy), reciprocal(dx), reciprocal(dx - dy)
+    beams = _beam_table(pose)[:, None, :]  # [B, 1, 5]
 
     def nearest(best, chunk):
-        kind, offset, lo, hi, valid = chunk  # [C] each
-        horizontal, vertical = kind == HORIZONTAL, kind == VERTICAL
-        to_line = offset - jnp.where(horizontal, oy, jnp.where(vertical, ox, ox - oy))
-        along_origin = jnp.where(vertical, oy, ox)
-        t = to_line * jnp.where(horizontal, inverse_h, jnp.where(vertical, inverse_v, inverse_d))  # [B, C]
-        along = along_origin + t * jnp.where(vertical, dy, dx)
-        hit = valid & (t >= 0) & (along >= lo - ENDPOINT_SLACK) & (along <= hi + ENDPOINT_SLACK)
-        return jnp.minimum(best, jnp.min(jnp.where(hit, t, jnp.inf), axis=-1)), None
+        return jnp.minimum(best, jnp.min(_hit_distances(beams, (pose[0], pose[1]), *chunk), axis=-1))
 
     pad = -scene.kind.shape[-1] % SEGMENT_CHUNK
     chunks = tuple(jnp.pad(getattr(scene, f), (0, pad)).reshape(-1, SEGMENT_CHUNK)
@@ -257,8 +269,7 @@ def scan(scene: Scene, pose: jax.Array, max_range: float = DEFAULT_RANGE) -> jax
 
     def body(carry):
         i, best = carry
-        best, _ = nearest(best, tuple(c[i] for c in chunks))
-        return i + 1, best
+        return i + 1, nearest(best, tuple(c[i] for c in chunks))
 
     num_chunks = chunks[0].shape[0]
     head = min(HEAD_CHUNKS, num_chunks)  # static bounds: a fixed-length loop
@@ -267,3 +278,120 @@ def scan(scene: Scene, pose: jax.Array, max_range: float = DEFAULT_RANGE) -> jax
     if head < num_chunks:
         _, best = jax.lax.while_loop(lambda carry: carry[0] < needed, body, (jnp.int32(head), best))
     return jnp.minimum(best, jnp.float32(max_range)).astype(jnp.float32)
+
+
+BEAM_STEP = float(FIELD_OF_VIEW / (NUM_BEAMS - 1))  # radians between neighbouring beams
+# Beams a row of `scan` tests: SPAN consecutive beams against one segment.
+SPAN = 16
+ROW_CHUNK = 128  # rows per step of `scan`'s running minimum
+# Row chunks that every `scan` takes as a fixed-length loop before its while loop (512 rows, more
+# than nearly all collision-free poses on real and generated maps need; see HEAD_CHUNKS).
+HEAD_ROW_CHUNKS = 4
+# metres: a segment this near the origin gets every beam (its angular interval is ill-conditioned
+# there); collision-free poses of the nav robot are at least its chassis radius from every segment.
+NEAR = 0.05
+# Beams of slack on both sides of a segment's angular interval: it covers `_atan2`'s error (about
+# 1e-5 rad), the float32 rounding of the beam angles (yaw + BEAM_ANGLES, growing with |yaw|: added
+# per scan) and of the hit test's intersection point near a segment end (ENDPOINT_SLACK, and
+# t's rounding at grazing incidence: < 1e-3 rad at NEAR).
+SPAN_MARGIN = 1.0
+
+
+def _atan2(y: jax.Array, x: jax.Array) -> jax.Array:
+    """atan2 within about 1e-5 rad (a minimax polynomial: ~40x cheaper than `jnp.arctan2` on a
+    CPU), 0 at the origin. Only `_beam_spans`'s angular intervals use it, with SPAN_MARGIN beams
+    of slack; the ranges themselves never do."""
+    ax, ay = jnp.abs(x), jnp.abs(y)
+    big, small = jnp.maximum(ax, ay), jnp.minimum(ax, ay)
+    a = small / jnp.where(big > 0, big, 1.0)
+    s = a * a
+    r = ((-0.0464964749 * s + 0.15931422) * s - 0.327622764) * s * a + a
+    r = jnp.where(ay > ax, 0.5 * np.pi - r, r)
+    r = jnp.where(x < 0, np.pi - r, r)
+    return jnp.where(y < 0, -r, r)
+
+
+def _beam_spans(scene: Scene, pose: jax.Array, max_range: float) -> tuple[jax.Array, jax.Array]:
+    """(first, count), int32 [2 N] each: the beams first .. first + count - 1 are the only ones
+    that can hit segment i % N (two runs per segment: its angular interval seen from the pose,
+    less the blind sector, can wrap from the last beam to the first through the back).
+
+    Conservative by construction: the interval between the segment's end directions, widened
+    by SPAN_MARGIN beams (plus the rounding of yaw + BEAM_ANGLES), every beam for a segment
+    within NEAR of the origin, none for an invalid one or one farther than `max_range` (a hit
+    there would be clipped to `max_range` anyway)."""
+    ox, oy, yaw = pose[0], pose[1], pose[2]
+    ends = scene.endpoints()
+    ax, ay, bx, by = ends[..., 0] - ox, ends[..., 1] - oy, ends[..., 2] - ox, ends[..., 3] - oy
+    ex, ey = bx - ax, by - ay
+    t = jnp.clip(-(ax * ex + ay * ey) / jnp.maximum(ex * ex + ey * ey, 1e-12), 0.0, 1.0)
+    gx, gy = ax + t * ex, ay + t * ey
+    squared = gx * gx + gy * gy  # squared distance from the origin to the segment
+    turn = _atan2(ax * by - ay * bx, ax * bx + ay * by)  # signed angle from end a to end b, (-pi, pi]
+    start = _atan2(ay, ax) - yaw + jnp.minimum(turn, 0.0) - float(BEAM_ANGLES[0])
+    start = start - 2 * np.pi * jnp.floor(start / (2 * np.pi))  # [0, 2 pi) from beam 0
+    # float32 rounding of yaw + BEAM_ANGLES[k] (half an ulp of |yaw| + 3 pi / 4) and of `start`
+    margin = SPAN_MARGIN + (jnp.abs(yaw) + 2 * np.pi) * 2.4e-7 / BEAM_STEP
+    low = jnp.where(jnp.isfinite(start), start / BEAM_STEP - margin, 0.0)
+    high = low + jnp.where(jnp.isfinite(turn), jnp.abs(turn) / BEAM_STEP + 2 * margin, NUM_BEAMS)
+    period = 2 * np.pi / BEAM_STEP  # beam-index units per turn
+
+    def run(low, high):
+        first = jnp.clip(jnp.ceil(low), 0, NUM_BEAMS)
+        last = jnp.clip(jnp.floor(high), -1, NUM_BEAMS - 1)
+        return first.astype(jnp.int32), jnp.maximum(last - first + 1, 0).astype(jnp.int32)
+
+    first, count = run(low, high)
+    wrapped_first, wrapped_count = run(low - period, high - period)
+    near = ~(squared >= NEAR ** 2)  # NaN (a non-finite pose) counts as near: every beam
+    seen = scene.valid & ~(squared > max_range ** 2)
+    first = jnp.where(near, 0, first)
+    count = jnp.where(seen, jnp.where(near, NUM_BEAMS, count), 0)
+    wrapped_count = jnp.where(seen & ~near, wrapped_count, 0)
+    return jnp.concatenate([first, wrapped_first], -1), jnp.concatenate([count, wrapped_count], -1)
+
+
+def scan(scene: Scene, pose: jax.Array, max_range: float = DEFAULT_RANGE) -> jax.Array:
+    """Ranges of the 720 beams from `pose` (float32 [3]: x, y, yaw), clipped at `max_range`.
+
+    Returns float32 [NUM_BEAMS] in metres, beam k at yaw + BEAM_ANGLES[k]; `max_range` is
+    static. The same ranges as `scan_reference` (the same per-pair arithmetic, over a subset of
+    pairs that holds every hit), at a fraction of its beam-segment pairs: each segment is
+    tested against the beams of its angular interval only (`_beam_spans`), which hold a few
+    beams per segment on average where the reference tests all 720. The intervals are cut into
+    rows of SPAN consecutive beams (a segment gets ceil(count / SPAN) rows); ROW_CHUNK rows at
+    a time are tested (one gather of SPAN beams' table entries per row) and written into the
+    720 ranges by a scatter-min. The first HEAD_ROW_CHUNKS chunks always run (a fixed-length
+    loop, no host sync on a GPU), further ones in a `lax.while_loop` only while rows remain
+    (under vmap, as many as the batch's busiest pose needs), so no hit is ever dropped.
+    """
+    chex.assert_shape(pose, (3,))
+    pose = jnp.asarray(pose, jnp.float32)
+    origin = (pose[0], pose[1])
+    beams = jnp.pad(_beam_table(pose), ((0, SPAN), (0, 0)))  # rows may run past the last beam
+    first, count = _beam_spans(scene, pose, max_range)
+    rows_of = (count + SPAN - 1) // SPAN  # [2 N]
+    rows_end = jnp.cumsum(rows_of)  # rows of runs 0 .. i
+    total = rows_end[-1]
+    segments = scene.kind.shape[-1]
+    fields = (scene.kind, scene.offset, scene.lo, scene.hi)
+
+    def body(carry):
+        i, best = carry
+        row = i * ROW_CHUNK + jnp.arange(ROW_CHUNK)
+        run = jnp.minimum(jnp.searchsorted(rows_end, row, side="right"), 2 * segments - 1)
+        within = row - (rows_end[run] - rows_of[run])  # the row's place in its run
+        used = row < total
+        beam = jnp.where(used, first[run] + within * SPAN, 0)  # [R], the row's first beam
+        left = jnp.where(used, count[run] - within * SPAN, 0)  # beams of its run from there on
+        kind, offset, lo, hi = (f[run % segments][:, None] for f in fields)
+        window = jax.vmap(lambda k: jax.lax.dynamic_slice_in_dim(beams, k, SPAN))(beam)  # [R, SPAN, 5]
+        valid = jnp.arange(SPAN) < left[:, None]
+        distance = _hit_distances(window, origin, kind, offset, lo, hi, valid)  # [R, SPAN]
+        return i + 1, best.at[beam[:, None] + jnp.arange(SPAN)].min(distance)
+
+    best = jnp.full(NUM_BEAMS + SPAN, jnp.inf, jnp.float32)
+    _, best = jax.lax.fori_loop(0, HEAD_ROW_CHUNKS, lambda _, carry: body(carry), (jnp.int32(0), best))
+    _, best = jax.lax.while_loop(lambda carry: carry[0] * ROW_CHUNK < total, body,
+                                 (jnp.int32(HEAD_ROW_CHUNKS), best))
+    return jnp.minimum(best[:NUM_BEAMS], jnp.float32(max_range)).astype(jnp.float32)

@@ -89,6 +89,7 @@ HFIELD_HEIGHT = 1.0  # metres from low to high vertices
 HFIELD_BASE = 0.1  # MuJoCo's base depth below the low vertices
 POSITION_SCALE = 0.1  # observation scale of metres
 COLLISION_CHECKS = ("mjx", "scene")
+LIDAR_SCANS = {"spans": lidar.scan, "reference": lidar.scan_reference}  # equal ranges; see NavEnvConfig.lidar_scan
 ACTUATOR_TIME_CONSTANT = 0.05  # seconds: mass / kv of the velocity actuators (nav_jackal.xml)
 FRAME_SIZE = lidar.NUM_BEAMS + 9
 
@@ -104,6 +105,9 @@ class NavEnvConfig:
     collision: str = "scene"  # "scene" (the chassis vs the LiDAR's level set) or "mjx" (MJX contacts); see NavEnv
     hfield_upsample: int = 2  # heightfield vertices per map cell and axis
     lidar_segments: int = 768  # budget of level-set segments of the field (real maps: 77-435)
+    # "spans" (lidar.scan) or "reference" (lidar.scan_reference, the brute-force scan it is tested
+    # against): the same ranges; the reference is there to measure the fast one against
+    lidar_scan: str = "spans"
     frame_stack: int = 1
     v_min: float = -1.0
     v_max: float = 2.0
@@ -126,6 +130,7 @@ class NavEnvConfig:
                   f"velocity actuators), got {self.control_dt / self.substeps:.3g} s")
         v.positive("nav.hfield_upsample", self.hfield_upsample, integer=True)
         v.positive("nav.lidar_segments", self.lidar_segments, integer=True)
+        v.one_of("nav.lidar_scan", self.lidar_scan, tuple(LIDAR_SCANS))
         v.positive("nav.frame_stack", self.frame_stack, integer=True)
         for name in ("v_min", "v_max", "omega_max", "goal_radius", "progress_reward", "time_penalty",
                      "collision_penalty", "success_reward"):
@@ -397,7 +402,7 @@ class NavEnv:
 
     def _frame(self, scene: lidar.Scene, pose: jax.Array, goal: jax.Array, action: jax.Array) -> jax.Array:
         """One observation frame, float32 [FRAME_SIZE]."""
-        ranges = lidar.scan(scene, pose, self.config.lidar_range)
+        ranges = LIDAR_SCANS[self.config.lidar_scan](scene, pose, self.config.lidar_range)
         to_goal = goal - pose[:2]
         bearing = jnp.arctan2(to_goal[1], to_goal[0]) - pose[2]
         return jnp.concatenate([
