@@ -6,13 +6,16 @@ physics of the same model (vmapped `mjx.step` x n_substeps, random ctrl, per-env
     python benchmarks/env_throughput.py --env quadruped --batch 4096 --variant contacts=full \\
         --variant contacts=feet --variant contacts=feet,solver_iterations=1,ls_iterations=5
     python benchmarks/env_throughput.py --env nav --batch 4096 --variant substeps=5 --variant substeps=4
+    python benchmarks/env_throughput.py --env nav --batch 16384 --variant lidar_scan=spans \
+        --variant lidar_scan=reference
 
 Works for any env of `gacl_jax.envs.make` that exposes `sys`, `mj_model`, `n_substeps` and
 `model_for_task(task)` (nav and quadruped). `--variant FIELD=V,...` times the env with those
 overrides of its config, one row per variant, in one process. The per-env physics models batch
 only the model leaves that `model_for_task` changes (the heightfields). `--brax-ant` also times
 brax's MJX `ant` on a flat floor, the reference cost of a 3D legged model. For navigation a
-third column times the LiDAR alone (720-beam scans of the same cached scenes, "scans/s"), so
+third column times the LiDAR alone (720-beam scans of the same cached scenes, "scans/s", with
+the env's `lidar_scan`: `--variant lidar_scan=reference` times the brute-force baseline), so
 that an env step splits into physics, LiDAR and the rest (observation, reward, auto-reset).
 Timings exclude compilation (reported apart); nothing here needs a GPU, but the numbers only
 mean something on one.
@@ -34,8 +37,7 @@ import numpy as np
 import gacl_jax as gj
 from gacl_jax import cli
 from gacl_jax.config import parse_overrides
-from gacl_jax.envs import lidar
-from gacl_jax.envs.navigation import NavEnv, NavEnvConfig
+from gacl_jax.envs.navigation import LIDAR_SCANS, NavEnv, NavEnvConfig
 from gacl_jax.envs.quadruped import QuadrupedEnvConfig
 from mujoco import mjx  # after gacl_jax, which imports MJX without its warp noise
 
@@ -111,8 +113,8 @@ def physics_rollout(env, model_of, steps: int):
 def lidar_rollout(env, steps: int):
     """jit(scenes, poses, key) -> float32 []: `steps` vmapped LiDAR scans of the cached scenes
     from poses jittered every step (so that no scan can be hoisted out of the loop): what the
-    nav env's observation costs by itself."""
-    scan = jax.vmap(functools.partial(lidar.scan, max_range=env.config.lidar_range))
+    nav env's observation costs by itself (the env's `lidar_scan`)."""
+    scan = jax.vmap(functools.partial(LIDAR_SCANS[env.config.lidar_scan], max_range=env.config.lidar_range))
 
     def rollout(scenes, poses, key):
         def body(total, key):

@@ -53,9 +53,14 @@ def surface_height(model, data, x, y):
 
 
 @pytest.fixture(scope="module")
-def world(barn_real):
+def nav_env():
+    return gj.envs.make("nav")
+
+
+@pytest.fixture(scope="module")
+def world(nav_env, barn_real):
     """The env, the scenes of all real maps, one C model per map of MAPS (heightfield written in)."""
-    env = gj.envs.make("nav")
+    env = nav_env
     scenes = jax.jit(jax.vmap(env.scene))(jnp.asarray(barn_real["grids"]))
     models = []
     for grid in barn_real["grids"][list(MAPS)]:
@@ -272,10 +277,10 @@ def test_scan_equals_the_reference_on_real_maps(world, batched_scans, clear_of, 
 
 
 @pytest.fixture(scope="module")
-def generated_scenes(world):
+def generated_scenes(nav_env):
     """Scenes of 48 maps of the env's generator and 16 i.i.d. random maps up to 50 % obstacles
     (denser than any real map: more segments, more rows per scan)."""
-    env = world[0]
+    env = nav_env
     grids = jnp.concatenate([barn.generate(jax.random.key(0), 48, env.barn_config, return_grids=True),
                              barn.random_grids(jax.random.key(1), 16, max_density=0.5)])
     return jax.jit(jax.vmap(env.scene))(grids)
@@ -320,11 +325,11 @@ def test_beam_spans_hold_every_hit_of_the_brute_force(world, which, seed):
         assert not outside.any(), f"pose {pose}: (beam, segment) {np.argwhere(outside)[:5].tolist()}"
 
 
-def test_scan_runs_further_row_chunks_when_a_pose_needs_them(world, batched_scans):
+def test_scan_runs_further_row_chunks_when_a_pose_needs_them(nav_env, batched_scans):
     """A checkerboard field (3307 segments, all in the budget) needs more rows than the fixed
-    head of HEAD_ROW_CHUNKS chunks: the while loop takes the rest, and the ranges still equal
+    head of HEAD_ROWS: the while loop takes the rest, and the ranges still equal
     the reference's."""
-    env = world[0]
+    env = nav_env
     checker = jnp.asarray(np.indices((30, 30)).sum(0) % 2, jnp.uint8)
     section = jax.jit(functools.partial(lidar.hfield_cross_section, origin=env.layout.origin,
                                         spacing=env.layout.spacing, max_segments=3328))
@@ -332,7 +337,7 @@ def test_scan_runs_further_row_chunks_when_a_pose_needs_them(world, batched_scan
     assert int(scene.dropped) == 0
     poses = jnp.asarray(random_poses(np.random.default_rng(0), 4))
     rows = jax.vmap(lambda p: jnp.sum((lidar._beam_spans(scene, p, 5.0)[1] + lidar.SPAN - 1) // lidar.SPAN))(poses)
-    assert int(rows.max()) > lidar.HEAD_ROW_CHUNKS * lidar.ROW_CHUNK
+    assert int(rows.max()) > lidar.HEAD_ROWS + lidar.ROW_CHUNK  # two iterations at least
     scenes = jax.tree.map(lambda a: jnp.broadcast_to(a, (4,) + a.shape), scene)
     assert_scans_agree(batched_scans, scenes, poses, 5.0)
 

@@ -17,6 +17,14 @@ soup would be far more work than this 2D level set; so the cross section and the
 below are written by hand. The scan equals `mujoco.mj_ray` against the heightfield (tests:
 real maps and random heightfields, within 1 cm; measured up to 2e-5 m) except for beams that
 graze a corner of the cross section within ~10 um, where hit or miss is a matter of rounding.
+
+Two scans give the same ranges: `scan_reference` tests every beam against every segment (brute
+force), `scan` (the env's) tests each segment only against the beams of its angular interval as
+seen from the pose, which leaves out nearly all of the reference's pairs (a beam can hit only a
+few segments), and writes its hits into the ranges with a scatter-min. Both use one beam-segment test
+(`_hit_distances`) on the same beam table, and `scan`'s pairs hold every pair that hits, so the
+two agree to rounding; the tests hold `scan` to `scan_reference`, and the benchmarks time it
+against it (NavEnvConfig.lidar_scan).
 """
 from __future__ import annotations
 
@@ -283,10 +291,12 @@ def scan_reference(scene: Scene, pose: jax.Array, max_range: float = DEFAULT_RAN
 BEAM_STEP = float(FIELD_OF_VIEW / (NUM_BEAMS - 1))  # radians between neighbouring beams
 # Beams a row of `scan` tests: SPAN consecutive beams against one segment.
 SPAN = 16
-ROW_CHUNK = 128  # rows per step of `scan`'s running minimum
-# Row chunks that every `scan` takes as a fixed-length loop before its while loop (512 rows, more
-# than nearly all collision-free poses on real and generated maps need; see HEAD_CHUNKS).
-HEAD_ROW_CHUNKS = 4
+# Rows that every `scan` tests in one loop-free step (more than nearly all collision-free poses on
+# real and generated maps need; under vmap a batch needs as many as its busiest pose), and the rows
+# per iteration of the while loop that takes any rest. One step, not a fixed-length loop, keeps
+# the kernels per scan few, which matters where a small batch is bound by launches.
+HEAD_ROWS = 512
+ROW_CHUNK = 128
 # metres: a segment this near the origin gets every beam (its angular interval is ill-conditioned
 # there); collision-free poses of the nav robot are at least its chassis radius from every segment.
 NEAR = 0.05
@@ -359,11 +369,11 @@ def scan(scene: Scene, pose: jax.Array, max_range: float = DEFAULT_RANGE) -> jax
     pairs that holds every hit), at a fraction of its beam-segment pairs: each segment is
     tested against the beams of its angular interval only (`_beam_spans`), which hold a few
     beams per segment on average where the reference tests all 720. The intervals are cut into
-    rows of SPAN consecutive beams (a segment gets ceil(count / SPAN) rows); ROW_CHUNK rows at
-    a time are tested (one gather of SPAN beams' table entries per row) and written into the
-    720 ranges by a scatter-min. The first HEAD_ROW_CHUNKS chunks always run (a fixed-length
-    loop, no host sync on a GPU), further ones in a `lax.while_loop` only while rows remain
-    (under vmap, as many as the batch's busiest pose needs), so no hit is ever dropped.
+    rows of SPAN consecutive beams (a segment gets ceil(count / SPAN) rows); a row gathers its
+    beams' table entries, and its hits are written into the 720 ranges by a scatter-min. The
+    first HEAD_ROWS rows are always tested (one loop-free step, no host sync on a GPU), further
+    ones ROW_CHUNK at a time in a `lax.while_loop` only while rows remain (under vmap, as many
+    as the batch's busiest pose needs), so no hit is ever dropped.
     """
     chex.assert_shape(pose, (3,))
     pose = jnp.asarray(pose, jnp.float32)
@@ -376,11 +386,19 @@ def scan(scene: Scene, pose: jax.Array, max_range: float = DEFAULT_RANGE) -> jax
     segments = scene.kind.shape[-1]
     fields = (scene.kind, scene.offset, scene.lo, scene.hi)
 
-    def body(carry):
-        i, best = carry
-        row = i * ROW_CHUNK + jnp.arange(ROW_CHUNK)
-        run = jnp.minimum(jnp.searchsorted(rows_end, row, side="right"), 2 * segments - 1)
-        within = row - (rows_end[run] - rows_of[run])  # the row's place in its run
+    rows_start = rows_end - rows_of
+    runs = jnp.arange(2 * segments, dtype=jnp.int32)
+
+    def test_rows(best, row0, size: int):
+        """best with the rows row0 .. row0 + size - 1 tested and written in."""
+        row = row0 + jnp.arange(size)
+        # the run of each row, loop-free (no searchsorted): the run holding row0, each run that
+        # starts after it marked where it starts, and a running maximum
+        here = jnp.where((rows_of > 0) & (rows_start >= row0), rows_start - row0, size)
+        marks = jnp.full(size, -1, jnp.int32).at[here].max(runs, mode="drop")
+        marks = marks.at[0].max(jnp.minimum(jnp.sum(rows_end <= row0, dtype=jnp.int32), 2 * segments - 1))
+        run = jax.lax.cummax(marks)
+        within = row - rows_start[run]  # the row's place in its run
         used = row < total
         beam = jnp.where(used, first[run] + within * SPAN, 0)  # [R], the row's first beam
         left = jnp.where(used, count[run] - within * SPAN, 0)  # beams of its run from there on
@@ -388,10 +406,10 @@ def scan(scene: Scene, pose: jax.Array, max_range: float = DEFAULT_RANGE) -> jax
         window = jax.vmap(lambda k: jax.lax.dynamic_slice_in_dim(beams, k, SPAN))(beam)  # [R, SPAN, 5]
         valid = jnp.arange(SPAN) < left[:, None]
         distance = _hit_distances(window, origin, kind, offset, lo, hi, valid)  # [R, SPAN]
-        return i + 1, best.at[beam[:, None] + jnp.arange(SPAN)].min(distance)
+        return best.at[beam[:, None] + jnp.arange(SPAN)].min(distance)
 
-    best = jnp.full(NUM_BEAMS + SPAN, jnp.inf, jnp.float32)
-    _, best = jax.lax.fori_loop(0, HEAD_ROW_CHUNKS, lambda _, carry: body(carry), (jnp.int32(0), best))
-    _, best = jax.lax.while_loop(lambda carry: carry[0] * ROW_CHUNK < total, body,
-                                 (jnp.int32(HEAD_ROW_CHUNKS), best))
+    best = test_rows(jnp.full(NUM_BEAMS + SPAN, jnp.inf, jnp.float32), 0, HEAD_ROWS)
+    _, best = jax.lax.while_loop(lambda carry: carry[0] < total,
+                                 lambda carry: (carry[0] + ROW_CHUNK, test_rows(carry[1], carry[0], ROW_CHUNK)),
+                                 (jnp.int32(HEAD_ROWS), best))
     return jnp.minimum(best[:NUM_BEAMS], jnp.float32(max_range)).astype(jnp.float32)
