@@ -13,14 +13,14 @@ set -u
 budget=${PERF_BUDGET:-465}
 if [ -n "${PERF_SMALL:-}" ]; then  # toy sizes: every stage's command line, in minutes on a CPU
   scan_envs=8 loop_envs=4 base_envs=4 env_steps=2 loop="--rollout-steps 4 --set vae.steps=2" base_steps=1
-  brax="--outer-steps 2 --evals 2 --eval-tasks 4 --set num_envs=4 --set rollout_steps=4" card=cpu
+  brax="--outer-steps 2 --evals 2 --eval-tasks 4 --set num_envs=4 --set rollout_steps=4" card=cpu scale=8
 else
   scan_envs=16384 loop_envs=4096 base_envs=128 env_steps=20 loop="--set vae.steps=1000" base_steps=5
-  brax="--outer-steps 40 --evals 3" card=cuda
+  brax="--outer-steps 40 --evals 3" card=cuda scale=1
 fi
-# `stage` under the call's budget: at most LIMIT seconds and what is left, skipped below MIN seconds
+# `stage` under the call's budget: at most LIMIT seconds (x scale) and what is left, skipped below MIN seconds
 bounded() {
-  local name=$1 limit=$2 min=$3; shift 3
+  local name=$1 limit=$(($2 * scale)) min=$3; shift 3
   local left=$((budget - SECONDS))
   if [ $left -lt $min ]; then echo "=== $name skipped: ${left} s left of the call's ${budget} s" | tee "$OUT/$name.log"; return; fi
   stage $name $((left < limit ? left : limit)) "$@"
