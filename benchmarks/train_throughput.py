@@ -19,12 +19,13 @@ the memory the chunk's program needs (XLA's memory analysis: arguments + outputs
 it. Compile time is the chunk's ahead-of-time compile; a warm-up chunk runs before the timings.
 Prints a table; --json writes it.
 `--trace DIR` profiles one more chunk of each row and prints its device ops per outer step, how
-busy the device was and the costliest ops (`trace_summary.py`): the profile of a missed target.
+busy the device was and the costliest ops (`investigations/trace_summary.py`): the profile of a missed target.
 """
 from __future__ import annotations
 
 import argparse
 import json
+import pathlib
 import statistics
 import sys
 import time
@@ -33,7 +34,7 @@ import jax
 
 from gacl_jax import cli
 
-sys.path.insert(0, __file__.rsplit("/", 1)[0])
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent / "investigations"))
 import trace_summary  # noqa: E402
 
 

@@ -1,6 +1,6 @@
 """Where the time of one outer step goes, and how far each part is from the card's limits.
 
-    python benchmarks/cost_split.py --env nav --envs 128 --rollout-steps 256 [--trace DIR] --json split.json
+    python benchmarks/investigations/cost_split.py --env nav --envs 128 --rollout-steps 256 [--trace DIR] --json split.json
 
 Times each part of the loop as its own jitted sub-program (compiled first, then the median of
 `--repeats` calls, synchronised), on the same batch as the training loop. Each returns all it
@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import pathlib
 import re
 import statistics
 import sys
@@ -44,7 +45,8 @@ import numpy as np
 
 from gacl_jax import cli
 
-sys.path.insert(0, __file__.rsplit("/", 1)[0])
+_HERE = pathlib.Path(__file__).resolve().parent
+sys.path[:0] = [str(_HERE), str(_HERE.parent)]  # trace_summary here, env_throughput in benchmarks/
 from env_throughput import env_rollout, lidar_rollout, per_task_models, physics_rollout, sample_tasks  # noqa: E402
 import trace_summary  # noqa: E402
 

@@ -1,6 +1,6 @@
 """The loops of a compiled training chunk and what one env step runs of them.
 
-    python benchmarks/loop_census.py --env nav --method base [--preset quick --envs 8 --rollout-steps 7]
+    python benchmarks/investigations/loop_census.py --env nav --method base [--preset quick --envs 8 --rollout-steps 7]
 
 Lists every `while` of the optimised HLO of `train.run(state, 1)` with its nesting, its known
 trip count (or "data-dependent") and its op name, then counts per env step (the loops nested in

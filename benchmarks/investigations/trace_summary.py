@@ -1,6 +1,6 @@
 """What a `jax.profiler` trace says about where the time goes: device ops, busy share, top ops.
 
-    python benchmarks/trace_summary.py TRACE_DIR [--per N] [--top 10]
+    python benchmarks/investigations/trace_summary.py TRACE_DIR [--per N] [--top 10]
 
 Reads the newest `*.trace.json.gz` under TRACE_DIR (what `jax.profiler.trace(dir)` writes) and
 sums the device timeline (`device_ops`): on a GPU the kernels and copies on the streams of every
@@ -21,7 +21,7 @@ On a GPU a traced program runs op by op: XLA switches its command buffers (CUDA 
 fusions, library calls and conditionals, on by default) off while a profile is active, unless
 XLA_FLAGS has --xla_enable_command_buffers_during_profiling=true. The counts are then launches
 in op-by-op mode and the trace's times are not the untraced run's; time the untraced program
-beside it (train_throughput.py and cost_split.py do).
+beside it (benchmarks/train_throughput.py and cost_split.py do).
 
 Parsed by hand: the profiler's own viewers (TensorBoard's profile plugin, xprof) are not in the
 GPU image, and the trace's JSON events (ph "X": ts and dur in microseconds) are all this needs.
