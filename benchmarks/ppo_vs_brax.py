@@ -23,7 +23,7 @@ step of ours starts fresh episodes.
 
 Both sides are evaluated at the same env-step counts on the same `--eval-tasks` held-out tasks
 (the deployment generator under the library's reserved seed, as `gj.evaluate` draws them; one
-episode each, deterministic actions, `evaluate.run_episodes`);
+episode each, deterministic actions, `evaluation.run_episodes`);
 evaluation time is excluded from the wall times. The first chunk of each side holds its compile
 (reported apart); SPS is the student's env steps over the remaining chunks' training time.
 "Time to return R" is when each side's evaluation first reaches R = the lower of the two best

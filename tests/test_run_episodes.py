@@ -1,4 +1,4 @@
-"""evaluate.run_episodes stops when every env has finished, and gives what the full-length
+"""evaluation.run_episodes stops when every env has finished, and gives what the full-length
 rollout gives: the first finished episode's metrics per env (reference: a plain Python loop
 over all `episode_length` steps with the same per-step keys)."""
 import jax

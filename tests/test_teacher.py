@@ -15,7 +15,7 @@ from gacl_jax import ConfigError
 from gacl_jax.agents import ppo
 from gacl_jax.agents.ppo import PPOConfig
 from gacl_jax.curriculum import teacher as T
-from gacl_jax.curriculum.teacher import CurriculumConfig
+from gacl_jax.curriculum.settings import CurriculumConfig
 from gacl_jax.tasks.vae import VAEConfig
 
 L = 4  # latent size for every test here
@@ -201,7 +201,7 @@ def test_proposals_are_bounded_but_the_buffer_keeps_the_raw_sample():
     np.testing.assert_allclose(proposal.log_prob, log_prob, rtol=1e-5)
     np.testing.assert_allclose(proposal.value, 0.0, atol=1e-6)
     z = 5 * np.random.default_rng(0).normal(size=(64, L)).astype(np.float32)
-    np.testing.assert_array_equal(T.bound_latent(make_cfg(latent_bound=1.5), z), np.clip(z, -1.5, 1.5))
+    np.testing.assert_array_equal(T.bound_latent(1.5, z), np.clip(z, -1.5, 1.5))
     assert np.any(np.abs(z) > 1.5)
 
 
@@ -315,7 +315,7 @@ def test_reference_indices_and_where_grounded():
 
 
 ADAPTIVE = make_cfg(adaptive_epsilon=True, epsilon=0.25)
-_adapt = jax.jit(functools.partial(T.adapt_epsilon, ADAPTIVE))
+_adapt = jax.jit(functools.partial(T.adapt_epsilon, ADAPTIVE.curriculum))
 
 
 @settings(max_examples=20, deadline=None)
@@ -332,7 +332,7 @@ def test_adapt_epsilon_rule(eps, ref, teach):
     # no reference episode this step, a method that never grounds, the rule switched off
     assert float(_adapt(eps32, np.float32(np.nan), teach32)) == eps32
     assert float(_adapt(np.float32(0.0), ref32, teach32)) == 0.0
-    assert float(T.adapt_epsilon(SHARED, eps32, ref32, teach32)) == eps32
+    assert float(T.adapt_epsilon(SHARED.curriculum, eps32, ref32, teach32)) == eps32
 
 
 def test_gru_teacher_reads_every_history_entry():
@@ -434,3 +434,16 @@ def test_teacher_check_script_writes_its_table_and_figure(tmp_path, capsys):
     results = json.loads((tmp_path / "teacher_check.json").read_text())["results"]
     assert set(results) == {"H_T=2"} and results["H_T=2"]["updates"] == 4
     assert (tmp_path / "teacher_check.png").stat().st_size > 0 and "H_T=2" in capsys.readouterr().out
+
+
+def test_teacher_check_regret_noise_reaches_the_teacher_not_the_metrics():
+    check = scripts.load("teacher_check")
+    cfg = check.teacher_config(2, num_slots=8)
+    clean, noisy = (jax.device_get(jax.jit(check.make_run(cfg, 2, "shared", noise))(jax.random.key(3)))
+                    for noise in (0.0, 5.0))
+    np.testing.assert_array_equal(clean["regret"], noisy["regret"])  # the same tasks, scored without noise
+    assert clean["updated"][1] == 1 and clean["value_loss"][1] != noisy["value_loss"][1]  # the critic saw it
+    with pytest.raises(ValueError, match="students"):
+        check.make_run(cfg, 2, "mixed")
+    with pytest.raises(ValueError, match="regret_noise"):
+        check.make_run(cfg, 2, "shared", -1.0)

@@ -14,7 +14,7 @@ The built-in domains "nav" (gacl_jax/domains/nav.py) and "quadruped" (domains/qu
 are imported on first use, so `import gacl_jax` builds neither.
 
 `make(cfg, reference)` binds the spec of `cfg.env` to a config and a reference set: a `Domain`,
-which train.py, evaluate.py and the curricula use.
+which train.py, evaluation.py and the curricula use.
 """
 from __future__ import annotations
 
