@@ -350,7 +350,7 @@ def test_reproduce_tables_cover_both_envs(tmp_path):
                  "env_steps_total": np.array([128.0, 128.0])}
         return {"evaluation": evaluation, "metrics": steps}
 
-    runs = {env: {"base": run(reproduce.METRICS[env], 0.25), "gacl": run(reproduce.METRICS[env], 0.75)}
+    runs = {env: {"base": run(domains.get(env).metrics, 0.25), "gacl": run(domains.get(env).metrics, 0.75)}
             for env in ("nav", "quadruped")}
     reproduce.write_tables(tmp_path, runs)
     with open(tmp_path / "results.csv") as f:
