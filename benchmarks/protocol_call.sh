@@ -4,6 +4,9 @@
 # archive per run. Run from the repo root with the wheels in .whl and the real BARN maps in .barn
 # (cp ../shared/data/barn/barn_train.npz .barn/; both git-ignored, both carried):
 #   bash benchmarks/protocol_call.sh nav/barn250/student/clutr [nav/barn50/student/base ...]
+#   PROTOCOL_SEEDS=2 bash benchmarks/protocol_call.sh nav/barn250/student/gacl/1   # 2 further seeds, base seed 1
+# A fifth field K > 0 runs further seeds of a run under base seed K (protocol.py's --base-seed; its
+# folder is METHOD-base-seed-K, which `protocol.py tables` pools with METHOD's seeds; no kept students).
 # PROTOCOL_MINUTES (default 6.5) bounds each run's training; PROTOCOL_SEEDS overrides the seeds;
 # PROTOCOL_SMOKE=1 runs the tiny preset (a check of the call on a CPU, no result).
 # What comes back in $OUT, per run: <env>_<reference>_<budget>_<method>.log and .tar.gz; unpack
@@ -14,19 +17,25 @@
 set -u
 . benchmarks/device_prelude.sh || exit 1
 for run in "$@"; do
-  IFS=/ read -r env reference budget method <<< "$run"
-  name=${env}_${reference}_${budget}_${method}
-  folder=runs/protocol/$run
+  IFS=/ read -r env reference budget method base_seed <<< "$run"
+  base_seed=${base_seed:-0}
+  run_name=$method; [ "$base_seed" != 0 ] && run_name=$method-base-seed-$base_seed
+  name=${env}_${reference}_${budget}_${run_name}
+  folder=runs/protocol/$env/$reference/$budget/$run_name
   stage $name 560 python3 experiments/protocol.py --results runs/protocol run --env $env --reference $reference \
-    --budget $budget --method $method --maps .barn/barn_train.npz --time-limit ${PROTOCOL_MINUTES:-6.5} \
-    ${PROTOCOL_SEEDS:+--seeds $PROTOCOL_SEEDS} ${PROTOCOL_SMOKE:+--smoke}
+    --budget $budget --method $method --base-seed $base_seed --maps .barn/barn_train.npz \
+    --time-limit ${PROTOCOL_MINUTES:-6.5} ${PROTOCOL_SEEDS:+--seeds $PROTOCOL_SEEDS} ${PROTOCOL_SMOKE:+--smoke}
   if [ -f $folder/evaluation.json ]; then
-    data=benchmarks/data/protocol/$run policies=benchmarks/data/policies/$env-$reference-$budget-$method
-    mkdir -p $data $policies
+    data=benchmarks/data/protocol/$env/$reference/$budget/$run_name
+    mkdir -p $data
     for f in config.json metrics.csv evaluation.json; do cp $folder/$f $data/; done
     cp "$OUT/$name.log" $data/train.log
-    cp $folder/kept/config.json $folder/kept/policy.npz $policies/
-    tar czf "$OUT/$name.tar.gz" $data $policies
+    kept=()
+    if [ -d $folder/kept ]; then
+      policies=benchmarks/data/policies/$env-$reference-$budget-$method
+      mkdir -p $policies && cp $folder/kept/config.json $folder/kept/policy.npz $policies/ && kept=($policies)
+    fi
+    tar czf "$OUT/$name.tar.gz" $data "${kept[@]}"
   else
     tar czf "$OUT/$name.tar.gz" $folder
   fi

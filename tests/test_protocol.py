@@ -165,3 +165,35 @@ def test_protocol_smoke_run_evaluates_keeps_and_tabulates(tmp_path, barn_npz):
     assert gj.load_policy(folder / protocol.KEPT_DIR, seed=1) is not None
     protocol.main(["--results", str(tmp_path), "tables"])
     assert "| base | " in (tmp_path / "tables.md").read_text()
+
+
+def _fake_run(protocol, results, method, successes, base_seed=0):
+    """An evaluated run of `method` (nav, barn250, equal student steps) with these per-seed successes."""
+    from gacl_jax.evaluate import report
+
+    folder = protocol.run_folder(results, "nav", "barn250", "student", method, base_seed)
+    folder.mkdir(parents=True)
+    record = {"tasks": {"generated": 10}, "reports": {"generated": report({"success": list(successes)}, 10)}}
+    (folder / "evaluation.json").write_text(json.dumps(record))
+    (folder / "metrics.csv").write_text("step,seed,env_steps_student,env_steps_total\n"
+                                        + "".join(f"1,{s},100,200\n" for s in range(len(successes))))
+
+
+def test_protocol_pools_a_runs_further_seeds_and_plans_the_missing_ones(tmp_path, capsys):
+    protocol = scripts.load("protocol")
+    _fake_run(protocol, tmp_path, "base", [0.5] * 5)
+    _fake_run(protocol, tmp_path, "gacl", [0.6, 0.7, 0.8])
+    protocol.main(["--results", str(tmp_path), "plan"])
+    plan = capsys.readouterr().out
+    assert "short  python experiments/protocol.py run --env nav --reference barn250 --budget student " \
+           "--method gacl --time-limit 7 --seeds 2 --base-seed 1   (3 of 5 seeds)" in plan
+    assert "done   python experiments/protocol.py run --env nav --reference barn250 --budget student --method base " in plan
+    _fake_run(protocol, tmp_path, "gacl", [0.9, 1.0], base_seed=1)
+    assert protocol.run_folder(tmp_path, "nav", "barn250", "student", "gacl", 1).name == "gacl-base-seed-1"
+    protocol.main(["--results", str(tmp_path), "plan"])
+    assert "done   python experiments/protocol.py run --env nav --reference barn250 --budget student --method gacl " \
+        in capsys.readouterr().out
+    protocol.main(["--results", str(tmp_path), "tables"])
+    table = (tmp_path / "tables.md").read_text()
+    # the five seeds pooled: mean 0.8, std sqrt(0.02), 30 points above base
+    assert "| gacl | 5 | 0.0 M / 0.0 M | 0.800 ± 0.141 " in table and "| +30.0 [" in table
