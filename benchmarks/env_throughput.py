@@ -246,4 +246,5 @@ def main(argv=None) -> list[dict]:
 
 
 if __name__ == "__main__":
+    cli.set_xla_defaults()
     main()

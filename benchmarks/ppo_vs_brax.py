@@ -23,7 +23,7 @@ step of ours starts fresh episodes.
 
 Both sides are evaluated at the same env-step counts on the same `--eval-tasks` held-out tasks
 (the deployment generator under the library's reserved seed, as `gj.evaluate` draws them; one
-episode each, deterministic actions, `evaluate.run_episodes`);
+episode each, deterministic actions, `evaluation.run_episodes`);
 evaluation time is excluded from the wall times. The first chunk of each side holds its compile
 (reported apart); SPS is the student's env steps over the remaining chunks' training time.
 "Time to return R" is when each side's evaluation first reaches R = the lower of the two best
@@ -44,7 +44,7 @@ from gacl_jax import cli
 
 def evaluate_policy(env, tasks, act, key) -> dict:
     """Mean episode metrics of `act(obs [n, O], key) -> actions [n, A]` on `tasks`."""
-    from gacl_jax.evaluate import run_episodes
+    from gacl_jax.evaluation import run_episodes
 
     out = run_episodes(env, lambda states, k: act(states.obs, k), tasks, key, env.config.episode_length)
     return {name: float(jnp.mean(value)) for name, value in out.items()}
@@ -134,7 +134,7 @@ def main(argv=None) -> dict:
 
     import gacl_jax as gj
     from gacl_jax.config import parse_overrides
-    from gacl_jax.evaluate import held_out_tasks
+    from gacl_jax.evaluation import held_out_tasks
 
     try:
         overrides = parse_overrides(args.set)
@@ -167,4 +167,5 @@ def main(argv=None) -> dict:
 
 
 if __name__ == "__main__":
+    cli.set_xla_defaults()
     main()

@@ -1,4 +1,4 @@
-"""evaluate.run_episodes stops when every env has finished, and gives what the full-length
+"""evaluation.run_episodes stops when every env has finished, and gives what the full-length
 rollout gives: the first finished episode's metrics per env (reference: a plain Python loop
 over all `episode_length` steps with the same per-step keys)."""
 import jax
@@ -7,7 +7,7 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from gacl_jax.evaluate import run_episodes
+from gacl_jax.evaluation import run_episodes
 from toy_env import PointMassEnv
 
 ENV = PointMassEnv(episode_length=12)

@@ -438,7 +438,7 @@ def _build(method: str, cfg, domain, vae_params, verbose: bool) -> PLRCurriculum
     if method == "plr" and settings.new_levels == "reference":
         num_reference = jax.tree.leaves(reference)[0].shape[0]
         return PLRCurriculum(settings, reference, jnp.zeros((num_reference, cfg.vae.latent_dim)), **common)
-    decode, latents = methods.task_vae(cfg, reference, vae_params, verbose)
+    decode, latents = methods.task_vae(cfg, domain, vae_params, verbose)
     teacher = None
     if method == "gacl_plr":
         teacher = methods.TeacherCurriculum(cfg, "gacl", decode, reference, latents, num_slots, cfg.vae.latent_dim)
