@@ -4,12 +4,20 @@ A task (a `NavTask` or `TerrainTask` pytree) is kept apart from the env state (a
 `reset(key, task)` starts an episode on a task, and `step` auto-resets to `state.next_task`
 when an episode ends, so a curriculum sets the next task between steps without touching the
 env's internals.
+
+Every env's `step` ends in the same auto-reset, `auto_reset(done, stepped, fresh)`: the env
+computes `stepped` (the state after this step, as if the episode went on) and `fresh` (the next
+episode's start on `next_task`, usually its own `reset`; navigation builds it from the scene it
+cached for `next_task` instead, so the auto-reset does not scan a second map), and
+`auto_reset` picks between them. The episode's return and length metrics are kept by
+`episode_totals`.
 """
 from __future__ import annotations
 
 from typing import Any, Protocol
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
@@ -57,6 +65,34 @@ class Env(Protocol):
     def step(self, state: State, action: jax.Array) -> State: ...
 
     def sample_target_tasks(self, key: jax.Array, n: int) -> Any: ...
+
+
+def episode_totals(state: State, reward: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """(return, length), float32 [] each, of the episode after this step: `state.metrics`'
+    'return' and 'length' so far, restarted from 0 where `state` ended an episode (its `done`),
+    plus this step's `reward` and 1. One env (no batch axis); vmap for a batch."""
+    start = state.done > 0
+    return (jnp.where(start, 0.0, state.metrics["return"]) + reward,
+            jnp.where(start, 0.0, state.metrics["length"]) + 1.0)
+
+
+def auto_reset(done: jax.Array, stepped: State, fresh: State) -> State:
+    """The state a step returns, for one env (no batch axis; vmap for a batch).
+
+    done:    float32 [], 1.0 where this step ended the episode.
+    stepped: the state after this step as if the episode went on: this step's obs, reward,
+             done, metrics and info ('truncation', and 'final_obs' equal to its obs).
+    fresh:   the next episode's start on `stepped.next_task` (the env's `reset`, or the same
+             built another way: navigation's from its scene cache). Its data, obs, task and
+             info are used; its info must have exactly stepped's keys and leaf shapes.
+
+    Where `done` is 0: `stepped`. Where 1: fresh's data, obs, task and info, with stepped's
+    reward, done, metrics, next_task and info 'truncation' and 'final_obs' (those describe the
+    episode that ended). Both are computed and selected leaf by leaf (as under vmap anyway)."""
+    ended = stepped.replace(data=fresh.data, obs=fresh.obs, task=fresh.task,
+                            info=dict(fresh.info, truncation=stepped.info["truncation"],
+                                      final_obs=stepped.info["final_obs"]))
+    return jax.tree.map(lambda a, b: jnp.where(done > 0, a, b), ended, stepped)
 
 
 def check_task_fields(task: Any, kind: type, shapes: dict[str, tuple]) -> bool:

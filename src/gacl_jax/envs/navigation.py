@@ -79,7 +79,8 @@ import numpy as np
 from gacl_jax import validation as v
 from gacl_jax.envs._mujoco import mjx, mujoco
 from gacl_jax.envs import lidar
-from gacl_jax.envs.base import State, check_step_input, check_task_fields, render_poses
+from gacl_jax.envs.base import (State, auto_reset, check_step_input, check_task_fields, episode_totals,
+                                 render_poses)
 from gacl_jax.tasks import barn
 
 ASSET = pathlib.Path(__file__).parent / "assets" / "nav_jackal.xml"
@@ -320,10 +321,10 @@ class NavEnv:
 
         prev = jax.tree.map(lambda m, f: jnp.where(state.done > 0, f, m), state.metrics,
                             _fresh_metrics(scene.dropped, jnp.float32(0.0)))
-        length = prev["length"] + 1
+        episode_return, length = episode_totals(state, reward)
         speed = jnp.linalg.norm(data.qvel[:2])
         metrics = {
-            "return": prev["return"] + reward,
+            "return": episode_return,
             "length": length,
             "speed": prev["speed"] + (speed - prev["speed"]) / length,
             "progress": jnp.where(success, 1.0, jnp.maximum(prev["progress"], self._progress(task, pose[:2]))),
@@ -335,14 +336,15 @@ class NavEnv:
         }
 
         key, _ = jax.random.split(state.info["rng"])
-        data = jax.tree.map(lambda r, d: jnp.where(done, r, d), self._start_data(next_task), data)
-        info = {"truncation": truncated.astype(jnp.float32), "final_obs": obs,
-                "steps": jnp.where(done, 0, steps).astype(jnp.int32), "rng": key,
-                "scene": jax.tree.map(lambda n, c: jnp.where(done, n, c), next_scene, scene),
-                "next_scene": next_scene, "next_obs": next_obs, "next_cached_for": next_task}
-        return State(data=data, obs=jnp.where(done, next_obs, obs), reward=reward, done=done.astype(jnp.float32),
-                     metrics=metrics, info=info,
-                     task=jax.tree.map(lambda n, t: jnp.where(done, n, t), next_task, task), next_task=next_task)
+        info = {"truncation": truncated.astype(jnp.float32), "final_obs": obs, "steps": steps, "rng": key,
+                "scene": scene, "next_scene": next_scene, "next_obs": next_obs, "next_cached_for": next_task}
+        stepped = State(data=data, obs=obs, reward=reward, done=done.astype(jnp.float32), metrics=metrics, info=info,
+                        task=task, next_task=next_task)
+        # the auto-reset's hook: the next episode's start from the cache (its scene and first
+        # observation), not `reset(next_task)`, which would build the scene and scan it again
+        fresh = stepped.replace(data=self._start_data(next_task), obs=next_obs, task=next_task,
+                                info=dict(info, steps=jnp.int32(0), scene=next_scene))
+        return auto_reset(stepped.done, stepped, fresh)
 
     # ---- pieces -------------------------------------------------------------------------------
 
