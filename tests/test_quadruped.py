@@ -281,7 +281,7 @@ def test_zero_torque_collapses(run):
     z = [s.data.qpos[ZERO, 2] for s in states[:first]]
     assert z[-1] < z[0] - 0.1
     # auto-reset: a fresh episode on the same task, the final observation kept for bootstrapping
-    assert ended.info["steps"][ZERO] == 0 and ended.info["episode_return"][ZERO] == 0
+    assert ended.info["steps"][ZERO] == 0 and ended.info["episode_feet3"][ZERO] == 0
     np.testing.assert_allclose(ended.data.qpos[ZERO, 2], Q.QuadrupedEnvConfig().base_height, atol=1e-5)
     assert not np.allclose(ended.info["final_obs"][ZERO], ended.obs[ZERO])
     assert ended.metrics["length"][ZERO] == first + 1

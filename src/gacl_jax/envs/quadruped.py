@@ -51,7 +51,8 @@ import numpy as np
 from gacl_jax import validation as v
 from gacl_jax.envs._mujoco import brax_math as bmath
 from gacl_jax.envs._mujoco import mjx, mujoco
-from gacl_jax.envs.base import State, check_step_input, check_task_fields, render_poses
+from gacl_jax.envs.base import (State, auto_reset, check_step_input, check_task_fields, episode_totals,
+                                 render_poses)
 from gacl_jax.tasks import terrain
 from gacl_jax.tasks.terrain import TerrainConfig, TerrainTask
 
@@ -233,7 +234,7 @@ class QuadrupedEnv:
         obs = self._observe(data.qpos, data.qvel, zeros, task)
         z = jnp.float32(0.0)
         info = {"truncation": z, "final_obs": obs, "steps": jnp.int32(0), "rng": key, "prev_action": zeros,
-                "start_x": data.qpos[0], "episode_return": z, "episode_feet3": z, "episode_collisions": z}
+                "start_x": data.qpos[0], "episode_feet3": z, "episode_collisions": z}
         metrics = {"success": z, "distance": z, "footstep_efficiency": z, "return": z, "length": z,
                    "trunk_collisions": z}
         return State(data=data, obs=obs, reward=z, done=z, metrics=metrics, info=info, task=task, next_task=task)
@@ -266,24 +267,17 @@ class QuadrupedEnv:
         done = (terminated | truncated).astype(jnp.float32)
         obs = self._observe(qpos, qvel, action, state.task)
         obs = jnp.where(finite, obs, 0.0)
-        ep_return = state.info["episode_return"] + reward
+        ep_return, length = episode_totals(state, reward)
         ep_feet3 = state.info["episode_feet3"] + (jnp.sum(feet) >= 3)
         ep_collisions = state.info["episode_collisions"] + collided
-        length = steps.astype(jnp.float32)
         distance = jnp.where(finite, base[0], x_prev) - state.info["start_x"]
         metrics = {"success": success.astype(jnp.float32), "distance": distance,
                    "footstep_efficiency": ep_feet3 / length, "return": ep_return, "length": length,
                    "trunk_collisions": ep_collisions}
         info = dict(state.info, truncation=truncated.astype(jnp.float32), final_obs=obs, steps=steps,
-                    prev_action=action, episode_return=ep_return, episode_feet3=ep_feet3,
-                    episode_collisions=ep_collisions)
+                    prev_action=action, episode_feet3=ep_feet3, episode_collisions=ep_collisions)
         stepped = state.replace(data=data, obs=obs, reward=reward, done=done, metrics=metrics, info=info)
-        reset = self.reset(state.info["rng"], state.next_task)
-        # after a reset: the new episode's data, obs, counters and task, with this step's reward,
-        # done, metrics, truncation and final observation
-        fresh = stepped.replace(data=reset.data, obs=reset.obs, task=state.next_task,
-                                info=dict(reset.info, truncation=info["truncation"], final_obs=obs))
-        return jax.tree.map(lambda a, b: jnp.where(done > 0, a, b), fresh, stepped)
+        return auto_reset(done, stepped, self.reset(state.info["rng"], state.next_task))
 
     # ---- pieces ------------------------------------------------------------------------------
 
