@@ -38,7 +38,7 @@ from brax.envs import base as brax_base
 from flax import struct
 
 from gacl_jax import validation as v
-from gacl_jax.envs.base import State
+from gacl_jax.envs.base import State, auto_reset, episode_totals
 
 
 _BRAX_COUNTS = ("length",)  # episode metrics brax's EpisodeWrapper keeps itself under these names
@@ -307,21 +307,16 @@ class TaskAdapter:
         steps = state.info["steps"] + 1
         terminated = bs.done > 0
         truncated = (steps >= self.episode_length) & ~terminated
-        done = terminated | truncated
-        start = state.done > 0  # the previous step ended an episode: statistics start again
-        metrics = {"return": jnp.where(start, 0.0, state.metrics["return"]) + reward,
-                   "length": jnp.where(start, 0.0, state.metrics["length"]) + 1.0}
+        done = (terminated | truncated).astype(jnp.float32)
+        episode_return, length = episode_totals(state, reward)
         rng, k_reset = jax.random.split(state.info["rng"])
+        info = {"truncation": truncated.astype(jnp.float32), "final_obs": obs, "steps": steps, "rng": rng}
+        metrics = {"return": episode_return, "length": length}
+        stepped = State(data=bs, obs=obs, reward=reward, done=done, metrics=metrics, info=info, task=state.task,
+                        next_task=state.next_task)
         fresh = self.reset(k_reset, state.next_task)
-
-        def pick(new, old):
-            return jnp.where(done, new, old)
-
-        info = {"truncation": truncated.astype(jnp.float32), "final_obs": obs,
-                "steps": jnp.where(done, 0, steps).astype(jnp.int32), "rng": rng}
-        return State(data=jax.tree.map(pick, fresh.data, bs), obs=pick(fresh.obs, obs), reward=reward,
-                     done=done.astype(jnp.float32), metrics=metrics, info=info,
-                     task=jax.tree.map(pick, state.next_task, state.task), next_task=state.next_task)
+        # the env's key goes on from this step's split in either branch (not the reset's own)
+        return auto_reset(done, stepped, fresh.replace(info=dict(fresh.info, rng=rng)))
 
     def sample_target_tasks(self, key: jax.Array, n: int) -> Any:
         return self.sample_tasks(key, n)
