@@ -287,6 +287,34 @@ def test_task_adapter_input_errors():
         no_range.return_range(ie.CartTask(mass=jnp.float32(1.0)))
 
 
+
+def test_auto_reset_and_episode_totals_keep_the_contract():
+    """envs/base.py's shared auto-reset, which every env's step ends in: where done, the fresh
+    episode's data, obs, task and info, with the step's reward, done, metrics, truncation and
+    final obs; elsewhere the stepped state. The totals restart after a done."""
+    from gacl_jax.envs.base import State, auto_reset, episode_totals
+
+    def state(x, done, task):
+        f = jnp.float32(x)
+        return State(data={"q": f}, obs=jnp.full(2, f), reward=f, done=jnp.float32(done),
+                     metrics={"return": f, "length": f}, info={"truncation": f, "final_obs": jnp.full(2, f),
+                                                               "steps": jnp.int32(x)},
+                     task=jnp.float32(task), next_task=jnp.float32(task + 1))
+
+    stepped, fresh = state(3.0, 1.0, 10.0), state(0.0, 0.0, 11.0)
+    for done in (0.0, 1.0):
+        out = auto_reset(jnp.float32(done), stepped, fresh)
+        pick = fresh if done else stepped
+        for got, want in [(out.data, pick.data), (out.obs, pick.obs), (out.task, pick.task),
+                          (out.info["steps"], pick.info["steps"]), (out.reward, stepped.reward),
+                          (out.done, stepped.done), (out.metrics, stepped.metrics),
+                          (out.next_task, stepped.next_task), (out.info["truncation"], stepped.info["truncation"]),
+                          (out.info["final_obs"], stepped.info["final_obs"])]:
+            jax.tree.map(np.testing.assert_array_equal, got, want)
+    assert [float(x) for x in episode_totals(state(3.0, 0.0, 0.0), jnp.float32(0.5))] == [3.5, 4.0]
+    assert [float(x) for x in episode_totals(state(3.0, 1.0, 0.0), jnp.float32(0.5))] == [0.5, 1.0]
+
+
 def test_make_train_takes_a_custom_domain_only_for_its_methods():
     """A hand-made domain without a codec trains with base, manual and dr (test_sweep.py trains
     one); the methods that decode or write tasks through a codec are refused before anything is
