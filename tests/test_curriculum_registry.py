@@ -78,7 +78,9 @@ def test_only_methods_that_ground_sweep_epsilon(first_task):
 
 
 def test_a_registered_method_trains_through_make_train(first_task):
-    cfg = gj.Config.preset("nav", "tiny", method="first_task", reference_size=4)
+    import toy_domain  # noqa: F401  (registers the "toy" domain: a cheap program, the same train loop)
+
+    cfg = gj.Config.preset("toy", "tiny", method="first_task", num_outer_steps=2, reference_size=4)
     train = gj.make_train(cfg)
     state = train.init(jax.random.PRNGKey(0))
     out = jax.jit(train)(jax.random.PRNGKey(0))
@@ -93,8 +95,8 @@ def test_a_registered_method_trains_through_make_train(first_task):
     assert all(np.array_equal(before[k]["kernel"], after[k]["kernel"]) for k in before if k.startswith("actor"))
     assert not any(np.array_equal(before[k]["kernel"], after[k]["kernel"]) for k in before if k.startswith("critic"))
     # every slot ran reference task 0
-    np.testing.assert_array_equal(np.asarray(out.state.snapshot.grid),
-                                  np.broadcast_to(np.asarray(train.reference.grid[0]), out.state.snapshot.grid.shape))
+    np.testing.assert_array_equal(np.asarray(out.state.snapshot.goal),
+                                  np.broadcast_to(np.asarray(train.reference.goal[0]), out.state.snapshot.goal.shape))
 
 
 def _imports(path: pathlib.Path, module: str, modules: set[str]) -> set[str]:

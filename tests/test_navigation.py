@@ -474,11 +474,11 @@ def test_substep_runs_the_constraint_solver_only_where_there_are_constraint_rows
     contacts the solver runs."""
     for env, solver_loops in ((nav[0], 0), (mjx_collision_env[0], 1)):
         task = make_task(walls_only(), straight_path())
-        state = env.reset(jax.random.key(0), task)
+        state = jax.jit(env.reset)(jax.random.key(0), task)
         model = env.model_for_task(task)
         data = state.data.replace(ctrl=jnp.array([1.0, 0.5, 0.3]))
         jaxpr = jax.make_jaxpr(functools.partial(navigation._advance, model))(data).jaxpr
         assert (_while_loops(jaxpr) > 0) == bool(solver_loops), env.config.collision
         if not solver_loops:
-            out = navigation._advance(model, data)
+            out = jax.jit(navigation._advance)(model, data)
             np.testing.assert_array_equal(out.qacc, out.qacc_smooth)

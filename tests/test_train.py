@@ -145,9 +145,11 @@ def test_typed_and_raw_keys_agree(gacl_run):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
 
 
-# gacl_no_task and gacl_no_performance differ from gacl_no_grounding only in traced teacher
-# switches (tested in test_teacher.py); they run with -m slow to keep the default suite short.
-FAST_METHODS = ("gacl_no_grounding", "clutr", "base")
+# The ablations differ from gacl (which the tests above run on nav) only in traced teacher
+# switches and epsilon (tested in test_teacher.py), so they run with -m slow, as the other
+# methods do, to keep the default suite short; clutr (its own VAE data, noise input, episodic
+# teacher) and base run here.
+FAST_METHODS = ("clutr", "base")
 
 
 @pytest.mark.parametrize("method", [m if m in FAST_METHODS else pytest.param(m, marks=pytest.mark.slow)
