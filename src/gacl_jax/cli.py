@@ -61,45 +61,28 @@ def entry_point(main):
     return wrapped
 
 
-def positive_int(text: str) -> int:
-    """argparse type: an integer > 0 (argparse's error names the flag)."""
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"must be an integer > 0, got {text!r}") from None
-    if value <= 0:
-        raise argparse.ArgumentTypeError(f"must be an integer > 0, got {value}")
-    return value
+def _bounded_number(kind: type, allow_zero: bool):
+    """argparse type: text -> kind (int, or a finite float) > 0, or >= 0 where allow_zero
+    (argparse's error names the flag)."""
+    bound = ">= 0" if allow_zero else "> 0"
+    noun = "an integer" if kind is int else "a number"
+
+    def parse(text: str):
+        try:
+            value = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"must be {noun} {bound}, got {text!r}") from None
+        if kind is int and not (value >= 0 if allow_zero else value > 0):
+            raise argparse.ArgumentTypeError(f"must be an integer {bound}, got {value}")
+        if kind is float and not (math.isfinite(value) and (value >= 0 if allow_zero else value > 0)):
+            raise argparse.ArgumentTypeError(f"must be a finite number {bound}, got {text}")
+        return value
+
+    parse.__name__ = ("non_negative_" if allow_zero else "positive_") + kind.__name__
+    return parse
 
 
-def non_negative_int(text: str) -> int:
-    """argparse type: an integer >= 0 (argparse's error names the flag)."""
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"must be an integer >= 0, got {text!r}") from None
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"must be an integer >= 0, got {value}")
-    return value
-
-
-def positive_float(text: str) -> float:
-    """argparse type: a finite number > 0 (argparse's error names the flag)."""
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"must be a number > 0, got {text!r}") from None
-    if not (math.isfinite(value) and value > 0):
-        raise argparse.ArgumentTypeError(f"must be a finite number > 0, got {text}")
-    return value
-
-
-def non_negative_float(text: str) -> float:
-    """argparse type: a finite number >= 0 (argparse's error names the flag)."""
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"must be a number >= 0, got {text!r}") from None
-    if not (math.isfinite(value) and value >= 0):
-        raise argparse.ArgumentTypeError(f"must be a finite number >= 0, got {text}")
-    return value
+positive_int = _bounded_number(int, allow_zero=False)
+non_negative_int = _bounded_number(int, allow_zero=True)
+positive_float = _bounded_number(float, allow_zero=False)
+non_negative_float = _bounded_number(float, allow_zero=True)
