@@ -288,12 +288,12 @@ def tables(args) -> int:
                 rows = []
                 for budget in ("student", "total"):
                     for method in methods:
-                        folder = run_folder(results, env, reference, budget, method)
-                        records = [r for _, r in evaluated_runs(results, env, reference, budget, method)]
-                        if not records or not (folder / "evaluation.json").is_file():
-                            continue
                         if budget == "total" and method in WITH_ANTAGONIST:
                             continue  # the same run as at equal student steps
+                        folder = run_folder(results, env, reference, budget, method)
+                        if not (folder / "evaluation.json").is_file():
+                            continue  # the row's steps are read from base seed 0's run
+                        records = [r for _, r in evaluated_runs(results, env, reference, budget, method)]
                         m = read_metrics(folder / "metrics.csv")
                         last = m["step"] == m["step"].max()
                         steps = f"{m['env_steps_student'][last].mean() / 1e6:.1f} M / {m['env_steps_total'][last].mean() / 1e6:.1f} M"
