@@ -18,7 +18,9 @@ The setting (what every method gets, and nothing of the test distribution that a
              the top decile by D_nav of 10,000 such maps, and for T_real = 50, `real_rest`, the
              200 real maps not in it.
   quadruped  T_real = 250 generated corridors (the default reference set; no real terrain
-             exists); test sets: the held-out corridors at levels 0, 0.5, 0.75 and 1.
+             exists); test sets: the held-out corridors at levels 0, 0.5, 0.75 and 1. Every
+             method runs the fast variant (VARIANTS: PD control, feet-only contacts, MuJoCo
+             Playground's solver), not the paper's torque control.
 Budget: every method runs the same outer steps (`--budget student`, the paper's protocol:
 equal student env steps); `--budget total` runs the methods without an antagonist (base,
 manual, plr, accel) twice as many, for equal total env steps. Sizes: nav 5 seeds x 512 envs x
@@ -53,6 +55,12 @@ DEFAULT_MAPS = ROOT.parent / "shared" / "data" / "barn" / "barn_train.npz"
 DEFAULT_RESULTS = ROOT / "benchmarks" / "data" / "protocol"
 SIZES = {"nav": {"num_envs": 512, "rollout_steps": 128, "num_outer_steps": 384, "seeds": 5},
          "quadruped": {"num_envs": 1024, "rollout_steps": 256, "num_outer_steps": 191, "seeds": 3}}
+# The quadruped's fast variant for every method: PD control, feet-only contacts and MuJoCo
+# Playground's solver settings. The paper's torque control with all 20 contact pairs steps about
+# 5x slower (RESULTS.md, issues 3-4), which puts 3 seeds x 50 M steps of GACL out of a card's
+# call budget; PD control is what MuJoCo Playground's legged robots learn with.
+VARIANTS = {"nav": {}, "quadruped": {"quadruped.control": "pd", "quadruped.contacts": "feet",
+                                     "quadruped.solver_iterations": 1, "quadruped.ls_iterations": 5}}
 REFERENCES = {"nav": ("barn250", "barn50"), "quadruped": ("generated250",)}
 MAIN = ("base", "manual", "clutr", "gacl")
 ABLATIONS = ("gacl", "gacl_no_grounding", "gacl_no_task", "gacl_no_performance")
@@ -118,11 +126,11 @@ def config(env: str, method: str, budget: str, smoke: bool = False):
     import gacl_jax as gj
 
     if smoke:
-        cfg = gj.Config.preset(env, "tiny", method=method, reference_size=8)
+        cfg = gj.Config.preset(env, "tiny", method=method, reference_size=8, **VARIANTS[env])
         return cfg.replace(num_outer_steps=cfg.num_outer_steps * (outer_steps(env, method, budget) // SIZES[env]["num_outer_steps"]))
     size = SIZES[env]
     return gj.Config.preset(env, "paper", method=method, num_envs=size["num_envs"], rollout_steps=size["rollout_steps"],
-                            num_outer_steps=outer_steps(env, method, budget))
+                            num_outer_steps=outer_steps(env, method, budget), **VARIANTS[env])
 
 
 def reference_file(name: str, maps: pathlib.Path, folder: pathlib.Path) -> pathlib.Path | None:
@@ -271,7 +279,7 @@ def figure(panels: list, path: pathlib.Path) -> None:
 
 
 def tables(args) -> int:
-    from gacl_jax.experiment import read_metrics
+    from gacl_jax.experiment import find_metrics, read_metrics
 
     results = pathlib.Path(args.results)
     lines = ["# The protocol's results (experiments/protocol.py)", "",
@@ -294,7 +302,7 @@ def tables(args) -> int:
                         if not (folder / "evaluation.json").is_file():
                             continue  # the row's steps are read from base seed 0's run
                         records = [r for _, r in evaluated_runs(results, env, reference, budget, method)]
-                        m = read_metrics(folder / "metrics.csv")
+                        m = read_metrics(find_metrics(folder))
                         last = m["step"] == m["step"].max()
                         steps = f"{m['env_steps_student'][last].mean() / 1e6:.1f} M / {m['env_steps_total'][last].mean() / 1e6:.1f} M"
                         label = method + (" (equal total steps)" if budget == "total" else "")

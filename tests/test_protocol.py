@@ -131,6 +131,8 @@ def test_protocol_budgets_are_equal_student_or_equal_total_steps():
         assert (cfg.num_envs, cfg.rollout_steps, cfg.num_outer_steps) == (size["num_envs"], size["rollout_steps"], n)
         assert cfg.num_envs * cfg.rollout_steps * n >= (25e6 if env == "nav" else 50e6)
         assert vae.training_config(cfg).data == "reference"  # the VAE knows T_real only
+    quadruped = protocol.config("quadruped", "base", "total").quadruped  # the fast variant, every method
+    assert (quadruped.control, quadruped.contacts, quadruped.solver_iterations, quadruped.ls_iterations) == ("pd", "feet", 1, 5)
 
 
 @settings(max_examples=25, deadline=None)
