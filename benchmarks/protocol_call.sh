@@ -10,7 +10,7 @@
 # PROTOCOL_MINUTES (default 6.5) bounds each run's training; PROTOCOL_SEEDS overrides the seeds;
 # PROTOCOL_SMOKE=1 runs the tiny preset (a check of the call on a CPU, no result).
 # What comes back in $OUT, per run: <env>_<reference>_<budget>_<method>.log and .tar.gz; unpack
-# the archive in the repo root (tar xzf NAME.tar.gz): a finished run's config.json, metrics.csv,
+# the archive in the repo root (tar xzf NAME.tar.gz): a finished run's config.json, metrics.csv.gz,
 # evaluation.json and log go to benchmarks/data/protocol/<run>/ and its kept students to
 # benchmarks/data/policies/<env>-<reference>-<budget>-<method>/; an unfinished run comes back
 # whole under runs/protocol/<run>/ (its checkpoint), to carry into the next call, which resumes it.
@@ -28,7 +28,7 @@ for run in "$@"; do
   if [ -f $folder/evaluation.json ]; then
     data=benchmarks/data/protocol/$env/$reference/$budget/$run_name
     mkdir -p $data
-    for f in config.json metrics.csv evaluation.json; do cp $folder/$f $data/; done
+    cp $folder/config.json $folder/evaluation.json $data/ && gzip -9nc $folder/metrics.csv > $data/metrics.csv.gz
     cp "$OUT/$name.log" $data/train.log
     kept=()
     if [ -d $folder/kept ]; then

@@ -2,7 +2,7 @@
 
     python experiments/teacher_curves.py runs/nav-gacl-1 [--out teacher.png] [--json teacher.json]
 
-Reads the run folder's metrics.csv (one row per outer step and seed) and draws four panels
+Reads the run folder's metrics.csv or metrics.csv.gz (one row per outer step and seed) and draws four panels
 against outer steps, one line per seed: the teacher policy's entropy and the norm of its mean
 latent (`teacher/policy_entropy`, `teacher/policy_mean_norm`), its critic's explained variance at
 each of its PPO updates, the difficulty of the tasks the teacher wrote beside that of the
@@ -85,12 +85,13 @@ def main(argv=None) -> int:
     p.add_argument("--out", default=None, help="figure path (default: RUN/teacher.png)")
     p.add_argument("--json", default=None, help="also write the summary here")
     args = p.parse_args(argv)
-    from gacl_jax.experiment import METRICS_FILE, read_metrics
+    from gacl_jax.experiment import find_metrics, read_metrics
 
     run = pathlib.Path(args.run)
-    if not (run / METRICS_FILE).is_file():
-        raise SystemExit(f"error: {run / METRICS_FILE} not found: not a run folder, or a run with no step yet")
-    m = per_seed(read_metrics(run / METRICS_FILE))
+    try:
+        m = per_seed(read_metrics(find_metrics(run)))
+    except FileNotFoundError as e:
+        raise SystemExit(f"error: {e}") from None
     missing = [q for q in QUANTITIES + ("teacher/updated",) if q not in m]
     if missing:
         raise SystemExit(f"error: {run} has no {', '.join(missing)} in its metrics: not a run of a method with a "

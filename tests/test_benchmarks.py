@@ -149,3 +149,31 @@ def test_env_throughput_nav_row_has_the_lidar_column(tmp_path):
     scripts.load("env_throughput", "benchmarks").main(["--env", "nav", "--batch", "2", "--steps", "1", "--json", str(out)])
     (row,) = json.loads(out.read_text())["results"]
     assert row["lidar_scans_per_s"] > 0 and row["env_steps_per_s"] > 0 and row["physics_env_steps_per_s"] > 0
+
+
+def test_device_stack_imports_without_the_gl_wheels_left_out_of_the_carry():
+    """device_prelude.sh's wheels lack pyopengl and glfw: mujoco, mjx, brax's PPO, distrax and both
+    envs must import and build without them (mujoco's renderer imports are optional)."""
+    import subprocess
+    import sys
+
+    code = ("import sys\nsys.modules['OpenGL'] = sys.modules['glfw'] = None\n"
+            "import distrax, mujoco, brax.training.agents.ppo.train\nfrom mujoco import mjx\n"
+            "import gacl_jax as gj\nfrom gacl_jax import envs\n"
+            "for name in ('nav', 'quadruped'): envs.make(name)\nprint('ok')")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300,
+                          env={**__import__("os").environ, "JAX_PLATFORMS": "cpu"})
+    assert done.returncode == 0 and done.stdout.strip().endswith("ok"), done.stderr[-2000:]
+
+
+def test_tracked_tree_leaves_room_for_the_device_wheels():
+    """What travels to the device (tracked files plus the ~28 MB of carried wheels and maps) must stay
+    under its 64 MiB: the committed data and kept policies may use at most 36 MiB."""
+    import subprocess
+
+    try:
+        names = subprocess.run(["git", "ls-files", "-z"], cwd=scripts.ROOT, capture_output=True, check=True).stdout
+    except (OSError, subprocess.CalledProcessError):
+        pytest.skip("not a git checkout")
+    size = sum((scripts.ROOT / n).stat().st_size for n in names.decode().split("\0") if n and (scripts.ROOT / n).is_file())
+    assert size < 36 * 2**20, f"tracked files take {size / 2**20:.1f} MiB: gzip data or keep fewer policies"

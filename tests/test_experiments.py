@@ -407,3 +407,33 @@ def test_reproduce_learning_curve_has_points_only_where_episodes_ended(monkeypat
     x, y = drawn["difficulty.png"]["nav"]["Base RL"]
     np.testing.assert_array_equal(x, [64.0, 128.0, 192.0])
     np.testing.assert_allclose(y, [0.2, 0.2, 0.4])
+
+
+def test_metrics_read_the_same_from_csv_and_gzip_and_find_metrics_prefers_the_live_file(tmp_path):
+    import gzip
+
+    text = "step,seed,student/return\n1,0,0.5\n1,1,-2\n2,0,1.25\n2,1,3\n"
+    (tmp_path / "gz").mkdir()
+    with gzip.open(tmp_path / "gz" / experiment.METRICS_ARCHIVE, "wt") as f:
+        f.write(text)
+    archived = experiment.read_metrics(experiment.find_metrics(tmp_path / "gz"))
+    assert archived["student/return"].tolist() == [0.5, -2.0, 1.25, 3.0]
+    (tmp_path / "gz" / experiment.METRICS_FILE).write_text(text.replace("3\n", "4\n"))  # a live run's file wins
+    assert experiment.read_metrics(experiment.find_metrics(tmp_path / "gz"))["student/return"][-1] == 4.0
+    with pytest.raises(FileNotFoundError, match="neither metrics.csv nor metrics.csv.gz"):
+        experiment.find_metrics(tmp_path)
+
+
+def test_teacher_curves_reads_a_committed_protocol_run(tmp_path, capsys):
+    """The committed barn250 GACL run (metrics.csv.gz): the summary says what RESULTS.md reports of
+    its teacher (entropy falls, the mean latent grows, its tasks get harder), and the figure is drawn."""
+    run = scripts.ROOT / "benchmarks" / "data" / "protocol" / "nav" / "barn250" / "student" / "gacl"
+    out = tmp_path / "teacher.png"
+    assert scripts.load("teacher_curves").main([str(run), "--out", str(out), "--json", str(tmp_path / "t.json")]) == 0
+    s = json.loads((tmp_path / "t.json").read_text())
+    assert s["teacher/policy_entropy@last"] < s["teacher/policy_entropy@first"] - 1
+    assert s["teacher/policy_mean_norm@last"] > s["teacher/policy_mean_norm@first"] + 0.5
+    assert s["difficulty_teacher@last"] > s["difficulty_teacher@first"]
+    assert out.stat().st_size > 10_000
+    with pytest.raises(SystemExit, match="neither metrics.csv nor metrics.csv.gz"):
+        scripts.load("teacher_curves").main([str(tmp_path)])

@@ -27,6 +27,7 @@ import csv
 import dataclasses
 import datetime
 import fcntl
+import gzip
 import hashlib
 import importlib.metadata
 import io
@@ -52,6 +53,7 @@ from gacl_jax.validation import GaclError, positive, require
 
 CONFIG_FILE = "config.json"
 METRICS_FILE = "metrics.csv"
+METRICS_ARCHIVE = "metrics.csv.gz"  # a finished run's metrics.csv gzipped, as benchmarks/data keeps them (a fifth of the bytes)
 CHECKPOINT_DIR = "checkpoints"
 SNAPSHOT_DIR = "snapshots"
 POLICY_DIR = "policy"
@@ -609,9 +611,19 @@ def _truncate_metrics(path: pathlib.Path, step: int) -> None:
     checkpoint.write_atomic(path, b"".join(kept))
 
 
+def find_metrics(folder: str | pathlib.Path) -> pathlib.Path:
+    """The metrics of run folder `folder`: its metrics.csv, else its gzipped copy metrics.csv.gz."""
+    folder = pathlib.Path(folder)
+    for name in (METRICS_FILE, METRICS_ARCHIVE):
+        if (folder / name).is_file():
+            return folder / name
+    raise FileNotFoundError(f"{folder} holds neither {METRICS_FILE} nor {METRICS_ARCHIVE}: not a run folder, "
+                            "or a run with no outer step yet")
+
+
 def read_metrics(path: str | pathlib.Path) -> dict[str, np.ndarray]:
-    """metrics.csv -> {column: array [rows]}."""
-    with open(path) as f:
+    """metrics.csv (or its gzip, a path ending in .gz) -> {column: array [rows]}."""
+    with (gzip.open if str(path).endswith(".gz") else open)(path, "rt") as f:
         rows = list(csv.reader(f))
     header, body = rows[0], np.array(rows[1:], dtype=float)
     return {h: body[:, i] for i, h in enumerate(header)}
