@@ -204,12 +204,15 @@ def _coerce(value: Any, current: Any, dotted: str) -> Any:
     return value
 
 
-def moved_fields(cls, d: dict[str, Any]) -> dict[str, Any]:
-    """`d` with the fields a section lists as moved (its MOVED: old name -> new dotted name
-    within the section) put where they are now, so that a config.json written before a move
-    still loads. A value given under both names is an error."""
-    moved = getattr(cls, "MOVED", {})
-    if not any(name in d for name in moved):
+def upgrade_fields(cls, d: dict[str, Any]) -> dict[str, Any]:
+    """`d`, a section of a config.json written by an older version, in the current layout, so
+    that old runs (and the committed policies) still load: the fields the section lists as
+    moved (its MOVED: old name -> new dotted name within the section) put where they are now (a
+    value given under both names is an error), and the fields it lists as added (its ADDED:
+    name -> the value every run ran with before the field existed) filled in where absent. A
+    field in neither stays missing, and loading a run names it."""
+    moved, added = getattr(cls, "MOVED", {}), getattr(cls, "ADDED", {})
+    if not any(name in d for name in moved) and all(name in d for name in added):
         return d
     d = {k: (dict(x) if isinstance(x, dict) else x) for k, x in d.items()}
     for old, new in moved.items():
@@ -221,11 +224,13 @@ def moved_fields(cls, d: dict[str, Any]) -> dict[str, Any]:
             target = target.setdefault(section, {})
         v.require(field not in target, old, f"is given twice: under its old name and as {new}")
         target[field] = d.pop(old)
+    for name, value in added.items():
+        d.setdefault(name, value)
     return d
 
 
 def _from_dict(cls, d: dict[str, Any], prefix: str):
-    d = moved_fields(cls, d)
+    d = upgrade_fields(cls, d)
     hints = typing.get_type_hints(cls)
     known = {f.name for f in dataclasses.fields(cls)}
     unknown = set(d) - known

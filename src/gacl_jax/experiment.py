@@ -46,7 +46,7 @@ import numpy as np
 
 import gacl_jax
 from gacl_jax import checkpoint
-from gacl_jax.config import Config, moved_fields
+from gacl_jax.config import Config, upgrade_fields
 from gacl_jax.validation import ConfigError
 from gacl_jax.train import check_hparams, make_train, sweep_field
 from gacl_jax.validation import GaclError, positive, require
@@ -172,8 +172,9 @@ def load_run_config(out_dir: str | pathlib.Path) -> dict:
 
 def _missing_fields(cls, d: dict, prefix: str) -> list[str]:
     """The dotted fields of dataclass `cls` (sections included) that the dict `d` lacks (fields
-    under the names they had before they moved count: `config.moved_fields`)."""
-    d = moved_fields(cls, d)
+    under the names they had before they moved, and fields added since with the value older runs
+    ran with, count: `config.upgrade_fields`)."""
+    d = upgrade_fields(cls, d)
     missing = []
     for f in dataclasses.fields(cls):
         if f.name not in d:
@@ -741,7 +742,8 @@ def load_policy(out_dir: str | pathlib.Path, seed: int = 0, deterministic: bool 
     A recurrent student (student.recurrent != "none"): `policy(obs, hidden) -> (action, hidden)`
     (`policy(obs, hidden, key)` when sampling), starting from `policy.zero_hidden(batch_shape)`
     (zeros [*batch_shape, recurrent_size]); zero the hidden state again at every episode start.
-    An observation whose last axis is not the env's observation size raises ValueError."""
+    An observation whose last axis is not the env's observation size (`policy.observation_size`;
+    `policy.action_size` the action's) raises ValueError."""
     from gacl_jax import domains
     from gacl_jax.agents import networks, ppo
 
@@ -777,4 +779,5 @@ def load_policy(out_dir: str | pathlib.Path, seed: int = 0, deterministic: bool 
             check(obs)
             action, _, _ = ppo.act(cfg.student, network, agent, obs, key)
             return jax.numpy.clip(action, -1.0, 1.0)
+    policy.observation_size, policy.action_size = env.observation_size, env.action_size
     return policy

@@ -71,6 +71,7 @@ import dataclasses
 import functools
 import math
 import pathlib
+from typing import ClassVar
 
 import jax
 import jax.numpy as jnp
@@ -117,6 +118,10 @@ class NavEnvConfig:
     time_penalty: float = 0.01  # per step
     collision_penalty: float = 1.0
     success_reward: float = 20.0
+
+    # Fields added since runs were first saved: name -> the value every run before it ran with
+    # (Config.from_dict fills it into an older config.json; see config.upgrade_fields).
+    ADDED: ClassVar[dict[str, str]] = {"lidar_scan": "reference"}
 
     def __post_init__(self):
         v.positive("nav.episode_length", self.episode_length, integer=True)
