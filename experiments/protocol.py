@@ -65,6 +65,9 @@ REFERENCES = {"nav": ("barn250", "barn50"), "quadruped": ("generated250",)}
 MAIN = ("base", "manual", "clutr", "gacl")
 ABLATIONS = ("gacl", "gacl_no_grounding", "gacl_no_task", "gacl_no_performance")
 OTHERS = ("plr", "accel", "gacl_plr")
+# Table II's T_real: the 50 real maps, where GACL's gain over Base RL is large enough for an
+# ablation's loss to show; with all 250 it is about a point (benchmarks/RESULTS.md).
+ABLATION_REFERENCE = "barn50"
 QUADRUPED_METHODS = ("gacl", "base", "clutr")
 WITH_ANTAGONIST = ("gacl", "gacl_no_grounding", "gacl_no_task", "gacl_no_performance", "clutr", "paired", "gacl_plr")
 LIMITED_SEED = 50  # the draw of the 50 maps of barn50
@@ -336,9 +339,10 @@ def plan(args) -> int:
     """Every run of the protocol, in the order to take them (most informative first)."""
     order = [("nav", "barn250", b, m) for b in ("student",) for m in ("gacl", "base", "clutr", "manual")]
     order += [("nav", "barn250", "total", m) for m in ("base", "manual")]
-    order += [("nav", "barn50", "student", m) for m in ("gacl", "base", "clutr")]
+    order += [("nav", "barn50", "student", m) for m in ("gacl", "base", "clutr", "manual")]
     order += [("quadruped", "generated250", "student", m) for m in QUADRUPED_METHODS]
-    order += [("nav", "barn250", "student", m) for m in ABLATIONS[1:] + OTHERS]
+    order += [("nav", ABLATION_REFERENCE, "student", m) for m in ABLATIONS[1:]]
+    order += [("nav", "barn250", "student", m) for m in OTHERS]
     order += [("nav", "barn250", "total", m) for m in ("plr", "accel")]
     results = pathlib.Path(args.results)
     for env, reference, budget, method in order:

@@ -440,15 +440,19 @@ def test_teacher_curves_reads_a_committed_protocol_run(tmp_path, capsys):
 
 
 def test_a_config_saved_before_a_field_was_added_loads_with_the_value_it_ran_with(base_run, tmp_path):
-    """nav.lidar_scan came after the first runs were saved: an older config.json (without it)
-    loads with the scan those runs used; any other missing field is still named."""
+    """nav.lidar_scan and the agents' target_kl came after the first runs were saved: an older
+    config.json (without them) loads with what those runs used; any other missing field is
+    still named."""
     saved = base_run[0] / experiment.CONFIG_FILE
     record = json.loads(saved.read_text())
     del record["config"]["nav"]["lidar_scan"]
+    for agent in ("student", "teacher"):  # target_kl came later still (the antagonist shares student)
+        del record["config"][agent]["target_kl"]
     old = tmp_path / "old"
     old.mkdir()
     (old / experiment.CONFIG_FILE).write_text(json.dumps(record))
-    assert gj.Config.from_dict(experiment.load_run_config(old)["config"]).nav.lidar_scan == "reference"
+    loaded = gj.Config.from_dict(experiment.load_run_config(old)["config"])
+    assert loaded.nav.lidar_scan == "reference" and loaded.student.target_kl is None
     assert gj.Config.from_dict(json.loads(saved.read_text())["config"]).nav.lidar_scan == "spans"
     del record["config"]["nav"]["v_max"]
     (old / experiment.CONFIG_FILE).write_text(json.dumps(record))

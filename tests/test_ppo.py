@@ -320,7 +320,8 @@ def test_update_metrics_and_statistics(rolled, masked_update):
     agent, tr = rolled["agent"], rolled["transitions"]
     new, metrics = masked_update(agent, tr, rolled["last_value"], jax.random.key(3), jnp.ones((ROLL_T, ROLL_B)))
     assert set(metrics) == {"policy_loss", "value_loss", "entropy", "approx_kl", "clip_frac", "grad_norm",
-                            "explained_variance", "nonfinite"}
+                            "explained_variance", "kl_stopped", "nonfinite"}
+    assert float(metrics["kl_stopped"]) == 0.0  # target_kl is off
     assert all(m.shape == () and m.dtype == jnp.float32 and np.isfinite(m) for m in metrics.values())
     assert float(metrics["nonfinite"]) == 0.0 and float(metrics["grad_norm"]) > 0.0
     assert int(new.updates) == 1
@@ -333,6 +334,33 @@ def test_update_metrics_and_statistics(rolled, masked_update):
     np.testing.assert_allclose(new.obs_stats.mean, mean, rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(new.obs_stats.var, second - mean**2, rtol=1e-4, atol=1e-6)
     assert float(new.obs_stats.count) == n0 + n1
+
+
+def test_target_kl_stops_an_update_at_the_first_minibatch_past_its_bound(rolled):
+    """target_kl: the steps from the first minibatch whose approx_kl exceeds 1.5 * target_kl on
+    are skipped. A bound below any step's KL leaves one step (the first minibatch's KL is 0
+    exactly): the same parameters as an update of one minibatch step; a bound no step reaches
+    changes nothing against target_kl=None (up to float rounding)."""
+    net, agent, tr, lv = rolled["net"], rolled["agent"], rolled["transitions"], rolled["last_value"]
+
+    def run(cfg):
+        return jax.jit(lambda a: ppo.update(cfg, net, a, tr, lv, jax.random.key(3)))(agent)
+
+    off, off_metrics = run(ROLL_CFG)
+    loose, loose_metrics = run(dataclasses.replace(ROLL_CFG, target_kl=1e6))
+    for a, b in zip(jax.tree.leaves(off.params), jax.tree.leaves(loose.params)):  # the same steps (up to XLA fusion)
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-7)
+    assert float(loose_metrics["kl_stopped"]) == 0.0 and float(off_metrics["approx_kl"]) > 0.0
+    tight, tight_metrics = run(dataclasses.replace(ROLL_CFG, target_kl=1e-12))
+    steps = ROLL_CFG.update_epochs * ROLL_CFG.num_minibatches
+    np.testing.assert_allclose(float(tight_metrics["kl_stopped"]), (steps - 1) / steps)
+    # Adam counts the steps it took: one (the first minibatch's), against every step without the bound
+    counts = [int(x) for x in jax.tree.leaves(tight.opt_state) if jnp.ndim(x) == 0 and jnp.issubdtype(x.dtype, jnp.integer)]
+    assert counts and all(c == 1 for c in counts), counts
+    assert all(int(x) == steps for x in jax.tree.leaves(off.opt_state) if jnp.ndim(x) == 0 and jnp.issubdtype(x.dtype, jnp.integer))
+    assert not all(np.array_equal(a, b) for a, b in zip(jax.tree.leaves(tight.params), jax.tree.leaves(agent.params)))
+    with pytest.raises(ConfigError, match="target_kl"):
+        dataclasses.replace(ROLL_CFG, target_kl=0.0)
 
 
 def test_update_with_everything_masked_moves_only_the_critic(rolled, masked_update):

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-from typing import Any, Callable
+from typing import Any, Callable, ClassVar
 
 import chex
 import jax
@@ -34,6 +34,10 @@ class PPOConfig:
     running statistics and clipped to +-obs_clip when normalize_obs. recurrent="gru" puts a GRU of
     recurrent_size units in the network (networks.ActorCritic): the rollout carries its hidden
     state, and the update re-runs it over each env's window, minibatches splitting the envs.
+    target_kl (None: off) stops an update early, as Stable-Baselines3's target_kl does: once a
+    minibatch's approx_kl to the rollout's policy exceeds 1.5 * target_kl, that step and every
+    later one of the update are skipped (parameters and optimiser state kept), so one update
+    cannot carry the policy far from the one that collected the data.
     """
 
     learning_rate: float = 3e-4
@@ -57,6 +61,11 @@ class PPOConfig:
     normalize_returns: bool = False
     recurrent: str = "none"
     recurrent_size: int = 128
+    target_kl: float | None = None
+
+    # Fields added since runs were first saved: name -> the value every run before it ran with
+    # (Config.from_dict fills it into an older config.json; see config.upgrade_fields).
+    ADDED: ClassVar[dict[str, Any]] = {"target_kl": None}
 
     def __post_init__(self):
         v.positive("learning_rate", self.learning_rate)
@@ -83,6 +92,8 @@ class PPOConfig:
         v.positive("obs_clip", self.obs_clip)
         v.one_of("recurrent", self.recurrent, RECURRENT)
         v.positive("recurrent_size", self.recurrent_size, integer=True)
+        if self.target_kl is not None:
+            v.positive("target_kl", self.target_kl)
 
 
 @struct.dataclass
@@ -455,7 +466,8 @@ def update(cfg: PPOConfig, network: ActorCritic, agent_state: AgentState, transi
     Returns (agent_state, metrics): float32 [] policy_loss, value_loss, entropy, approx_kl,
     clip_frac, grad_norm (before clipping; means over minibatch steps; value_loss in the
     critic's standardised units when normalize_returns), explained_variance
-    (of the returns by the rollout's values; 0 when the returns are constant) and nonfinite
+    (of the returns by the rollout's values; 0 when the returns are constant), kl_stopped (the
+    share of minibatch steps that cfg.target_kl skipped; 0 when it is None) and nonfinite
     (1.0 if any loss, gradient or resulting parameter was NaN/inf).
     """
     _check_transitions(transitions, last_value, policy_mask, agent_state.obs_stats.mean.shape[0])
@@ -501,13 +513,18 @@ def update(cfg: PPOConfig, network: ActorCritic, agent_state: AgentState, transi
     grad_fn = jax.value_and_grad(functools.partial(ppo_loss, cfg, network, coefficients=coef), has_aux=True)
 
     def minibatch_step(carry, minibatch):
-        params, opt_state = carry
+        params, opt_state, stopped = carry
         (loss, terms), grads = grad_fn(params, minibatch)
-        updates, opt_state = tx.update(grads, opt_state, params)
+        updates, new_opt_state = tx.update(grads, opt_state, params)
         grad_norm = optax.tree.norm(grads)
-        terms = {**terms, "grad_norm": grad_norm,
+        new_params = optax.apply_updates(params, updates)
+        if cfg.target_kl is not None:  # skip this step and the rest of the update (class doc)
+            stopped = stopped | (terms["approx_kl"] > 1.5 * cfg.target_kl)
+            new_params, new_opt_state = jax.tree.map(lambda old, new: jnp.where(stopped, old, new),
+                                                     (params, opt_state), (new_params, new_opt_state))
+        terms = {**terms, "grad_norm": grad_norm, "kl_stopped": stopped.astype(jnp.float32),
                  "nonfinite": 1.0 - (jnp.isfinite(loss) & jnp.isfinite(grad_norm)).astype(jnp.float32)}
-        return (optax.apply_updates(params, updates), opt_state), terms
+        return (new_params, new_opt_state, stopped), terms
 
     def epoch(carry, epoch_key):
         order = jax.random.permutation(epoch_key, size)
@@ -516,8 +533,8 @@ def update(cfg: PPOConfig, network: ActorCritic, agent_state: AgentState, transi
             minibatches = shard_minibatches(minibatches)
         return jax.lax.scan(minibatch_step, carry, minibatches)
 
-    (params, opt_state), terms = jax.lax.scan(epoch, (agent_state.params, agent_state.opt_state),
-                                              jax.random.split(key, cfg.update_epochs))
+    (params, opt_state, _), terms = jax.lax.scan(epoch, (agent_state.params, agent_state.opt_state, jnp.asarray(False)),
+                                                 jax.random.split(key, cfg.update_epochs))
     params_finite = jnp.all(jnp.stack([jnp.all(jnp.isfinite(p)) for p in jax.tree.leaves(params)]))
     metrics = {k: x.mean() for k, x in terms.items() if k != "nonfinite"}
     metrics["nonfinite"] = jnp.maximum(terms["nonfinite"].max(), 1.0 - params_finite.astype(jnp.float32))
