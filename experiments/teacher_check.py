@@ -105,19 +105,19 @@ def make_run(cfg, num_steps: int, students: str = "varied", regret_noise: float 
             competence = jnp.full((num_slots,), SHARED_COMPETENCE)
         best_d, best_regret = best_difficulty(competence)
         reference = jax.random.normal(k_ref, (NUM_REFERENCE, latent))
-        ts = T.init_teacher(cfg, k_init, num_slots)
+        ts = T.init_teacher(cfg.teacher, cfg.curriculum, k_init, num_slots, latent, cfg.method)
 
         def step(ts, key):
             k_prop, k_ground, k_ref_index, k_obs, k_upd, k_noise = jax.random.split(key, 6)
-            proposal = T.propose(cfg, ts, k_prop)
+            proposal = T.propose(cfg.teacher, cfg.curriculum, ts, k_prop)
             grounded = T.ground(k_ground, ts.epsilon, num_slots)
             ref = reference[T.reference_indices(k_ref_index, num_slots, NUM_REFERENCE)]
             z = T.where_grounded(grounded, ref, proposal.z)
             d = difficulty(z)
             regret, student = outcomes(d, competence)
             seen = regret + regret_noise * jax.random.normal(k_noise, regret.shape)
-            ts = T.observe(cfg, ts, proposal, seen, z, student, grounded, k_obs)
-            ts, m = T.maybe_update(cfg, ts, k_upd)
+            ts = T.observe(ts, proposal, seen, z, student, grounded, k_obs)
+            ts, m = T.maybe_update(cfg.teacher, cfg.curriculum, ts, k_upd)
             own = (~grounded).astype(jnp.float32)
             share = jnp.maximum(own.sum(), 1.0)
             metrics = {"efficiency": jnp.sum(own * regret / best_regret) / share,

@@ -34,10 +34,10 @@ SHARED = make_cfg(num_slots=S, horizon=H, history=K)
 def teacher_step(cfg, ts, key, best, returns, grounded):
     """propose -> regret = -||z - best||^2 -> observe (recording the bounded z) -> maybe_update."""
     k_prop, k_obs, k_upd = jax.random.split(key, 3)
-    proposal = T.propose(cfg, ts, k_prop)
+    proposal = T.propose(cfg.teacher, cfg.curriculum, ts, k_prop)
     regret = -jnp.sum((proposal.z - best) ** 2, -1)
-    ts = T.observe(cfg, ts, proposal, regret, proposal.z, returns, grounded, k_obs)
-    ts, metrics = T.maybe_update(cfg, ts, k_upd)
+    ts = T.observe(ts, proposal, regret, proposal.z, returns, grounded, k_obs)
+    ts, metrics = T.maybe_update(cfg.teacher, cfg.curriculum, ts, k_upd)
     return ts, proposal, regret, metrics
 
 
@@ -47,8 +47,13 @@ def teacher_step(cfg, ts, key, best, returns, grounded):
 step = jax.jit(functools.partial(teacher_step, SHARED))
 
 
+def new_teacher(cfg, key, num_slots, action_dim=L):
+    """T.init_teacher from a whole Config's sections (its method, latent size L unless given)."""
+    return T.init_teacher(cfg.teacher, cfg.curriculum, key, num_slots, action_dim, cfg.method)
+
+
 def init(method="gacl", seed=0, **curriculum):
-    return T.init_teacher(make_cfg(method, num_slots=S, horizon=H, history=K, **curriculum), jax.random.key(seed), S)
+    return new_teacher(make_cfg(method, num_slots=S, horizon=H, history=K, **curriculum), jax.random.key(seed), S)
 
 
 # numpy inputs (never weakly typed), so every call of `step` hits the one compiled program
@@ -77,12 +82,12 @@ def test_adaptive_epsilon_must_start_inside_its_bounds():
 
 def test_methods_without_a_teacher_are_refused():
     with pytest.raises(ConfigError, match="method"):
-        T.init_teacher(make_cfg("dr"), jax.random.key(0), 8)
+        new_teacher(make_cfg("dr"), jax.random.key(0), 8)
 
 
 def test_slots_must_split_into_the_teacher_minibatches():
     with pytest.raises(ConfigError, match="teacher.num_minibatches"):
-        T.init_teacher(make_cfg(horizon=3), jax.random.key(0), 1)  # a batch of 3 * 1 into 2 minibatches
+        new_teacher(make_cfg(horizon=3), jax.random.key(0), 1)  # a batch of 3 * 1 into 2 minibatches
 
 
 # ---- history ring buffer ---------------------------------------------------------------------
@@ -122,9 +127,9 @@ def test_observe_rejects_wrong_shapes():
     zeros = jnp.zeros(S)
     proposal = T.Proposal(obs=ts.last_obs, z_raw=ORIGIN, z=ORIGIN, log_prob=zeros, value=zeros)
     with pytest.raises(AssertionError, match="observe"):
-        T.observe(SHARED, ts, proposal, jnp.zeros(S + 1), ORIGIN, HALF, NONE_GROUNDED, jax.random.key(1))
+        T.observe(ts, proposal, jnp.zeros(S + 1), ORIGIN, HALF, NONE_GROUNDED, jax.random.key(1))
     with pytest.raises(AssertionError, match="observe"):
-        T.observe(SHARED, ts, proposal, jnp.zeros(S), ORIGIN[:, :2], HALF, NONE_GROUNDED, jax.random.key(1))
+        T.observe(ts, proposal, jnp.zeros(S), ORIGIN[:, :2], HALF, NONE_GROUNDED, jax.random.key(1))
 
 
 # ---- transition buffer -----------------------------------------------------------------------
@@ -173,13 +178,13 @@ def test_update_under_vmap_is_each_members_own():
     for i in range(H - 1):
         ts, *_ = step(ts, jax.random.key(i), ORIGIN, HALF, NONE_GROUNDED)
     k_prop, k_obs = jax.random.split(jax.random.key(9))
-    proposal = T.propose(SHARED, ts, k_prop)
-    full = T.observe(SHARED, ts, proposal, -jnp.sum(proposal.z ** 2, -1), proposal.z, HALF, NONE_GROUNDED, k_obs)
+    proposal = T.propose(SHARED.teacher, SHARED.curriculum, ts, k_prop)
+    full = T.observe(ts, proposal, -jnp.sum(proposal.z ** 2, -1), proposal.z, HALF, NONE_GROUNDED, k_obs)
     assert int(full.buffer.index) == H and int(ts.buffer.index) == H - 1
     pair = jax.tree.map(lambda a, b: jnp.stack([a, b]), full, ts)
     keys = jax.random.split(jax.random.key(10), 2)
-    batched = jax.jit(jax.vmap(functools.partial(T.maybe_update, SHARED)))(pair, keys)
-    update = jax.jit(functools.partial(T.maybe_update, SHARED))
+    batched = jax.jit(jax.vmap(functools.partial(T.maybe_update, SHARED.teacher, SHARED.curriculum)))(pair, keys)
+    update = jax.jit(functools.partial(T.maybe_update, SHARED.teacher, SHARED.curriculum))
     for b, member in enumerate((full, ts)):
         alone = update(member, keys[b])
         for x, y in zip(jax.tree.leaves(alone), jax.tree.leaves(jax.tree.map(lambda a: a[b], batched))):
@@ -269,7 +274,7 @@ def differing_leaves(a, b):
 
 def test_gacl_and_clutr_differ_only_in_done_flags_teacher_input_and_epsilon():
     cfg_c = make_cfg("clutr", num_slots=S, horizon=H, history=K)
-    ts_g, ts_c = init("gacl"), T.init_teacher(cfg_c, jax.random.key(0), S)
+    ts_g, ts_c = init("gacl"), new_teacher(cfg_c, jax.random.key(0), S)
     assert differing_leaves(ts_g, ts_c) == {".last_obs", ".epsilon", ".switches.noise_input", ".switches.episodic"}
     assert float(ts_g.epsilon) == SHARED.curriculum.epsilon and float(ts_c.epsilon) == 0.0
     # one program: cfg.method is never read while stepping, the method is in the state
@@ -337,8 +342,8 @@ def test_adapt_epsilon_rule(eps, ref, teach):
 
 def test_gru_teacher_reads_every_history_entry():
     cfg = make_cfg(num_slots=S, horizon=H, history=3, teacher_network="gru")
-    network = T.teacher_network(cfg, L)
-    obs_size = T.observation_size(cfg, L)
+    network = T.teacher_network(cfg.teacher, cfg.curriculum, L)
+    obs_size = T.observation_size(cfg.curriculum, L)
 
     @jax.jit
     def run(key):
@@ -355,7 +360,7 @@ def test_gru_teacher_reads_every_history_entry():
 def test_teacher_can_act_in_another_space_than_the_vae_latent():
     # PAIRED's teacher writes tasks directly: its action size is the task writer's, not L
     def run(key):
-        ts = T.init_teacher(SHARED, key, S, action_dim=6)
+        ts = new_teacher(SHARED, key, S, action_dim=6)
         ts, proposal, _, metrics = teacher_step(SHARED, ts, key, jnp.zeros((S, 6)), HALF, NONE_GROUNDED)
         return ts, proposal, metrics
 

@@ -143,11 +143,12 @@ class TeacherCurriculum:
         self.regret_fn = regret_lib.get(cfg.curriculum.regret)
 
     def init(self, key):
-        return teacher_lib.init_teacher(self.cfg, key, self.num_slots, action_dim=self.action_dim, method=self.method)
+        return teacher_lib.init_teacher(self.cfg.teacher, self.cfg.curriculum, key, self.num_slots, self.action_dim,
+                                        self.method)
 
     def propose(self, state, key):
         k_prop, k_dec, k_ground, k_ref = jax.random.split(key, 4)
-        proposal = teacher_lib.propose(self.cfg, state, k_prop)
+        proposal = teacher_lib.propose(self.cfg.teacher, self.cfg.curriculum, state, k_prop)
         tasks, stats = self.decode(proposal.z, k_dec)
         grounded = teacher_lib.ground(k_ground, state.epsilon, self.num_slots)
         index = teacher_lib.reference_indices(k_ref, self.num_slots, self.num_reference)
@@ -160,10 +161,10 @@ class TeacherCurriculum:
     def observe(self, state, tp: TeacherProposal, results: base.Results, key):
         k_obs, k_upd = jax.random.split(key)
         regret = self.regret_fn(results.student, results.antagonist)
-        state = teacher_lib.observe(self.cfg, state, tp.proposal, regret, tp.recorded_latent,
+        state = teacher_lib.observe(state, tp.proposal, regret, tp.recorded_latent,
                                     results.student_return_norm, tp.grounded, k_obs)
-        state, metrics = teacher_lib.maybe_update(self.cfg, state, k_upd)
-        metrics.update(teacher_lib.policy_summary(self.cfg, state))
+        state, metrics = teacher_lib.maybe_update(self.cfg.teacher, self.cfg.curriculum, state, k_upd)
+        metrics.update(teacher_lib.policy_summary(self.cfg.teacher, self.cfg.curriculum, state))
         ret_teacher = masked_mean(results.student_return_norm, ~tp.grounded)
         ret_ground = masked_mean(results.student_return_norm, tp.grounded)
         state = state.replace(epsilon=teacher_lib.adapt_epsilon(self.cfg.curriculum, state.epsilon, ret_ground,

@@ -2,11 +2,15 @@
 
 One teacher step per outer step, for S task slots at once (one per env):
 
-    proposal = propose(cfg, ts, key)              # z ~ pi(. | s_T), bounded to the VAE's region
+    ts = init_teacher(cfg.teacher, cfg.curriculum, key, S, latent_dim, "gacl")
+    proposal = propose(cfg.teacher, cfg.curriculum, ts, key)  # z ~ pi(. | s_T), bounded to the VAE's region
     grounded = ground(key, ts.epsilon, S)         # these slots run a reference task instead
     ... decode z, run student and antagonist, regret [S] ...
-    ts = observe(cfg, ts, proposal, regret, recorded_latent, student_return_norm, grounded, key)
-    ts, metrics = maybe_update(cfg, ts, key)      # PPO every H_T teacher steps
+    ts = observe(ts, proposal, regret, recorded_latent, student_return_norm, grounded, key)
+    ts, metrics = maybe_update(cfg.teacher, cfg.curriculum, ts, key)  # PPO every H_T teacher steps
+
+Each function takes the sections it reads, the teacher's PPOConfig (`teacher`) and the
+CurriculumConfig (`c`), not the whole Config.
 
 The teacher's state s_T is its history of the last k (task latent, normalised student return)
 pairs per slot. Which method runs (gacl, its ablations, clutr, paired) is data in the state
@@ -174,14 +178,14 @@ class HistoryGRU(nn.Module):
         return head(states[:, -1].reshape(batch_shape + (self.gru_size,)))
 
 
-def teacher_network(cfg, action_dim: int) -> nn.Module:
-    """The teacher's actor-critic for a `Config`, acting in [action_dim] (the VAE latent, L)."""
-    c = cfg.curriculum
+def teacher_network(teacher: ppo.PPOConfig, c, action_dim: int) -> nn.Module:
+    """The teacher's actor-critic (c.teacher_network of the CurriculumConfig `c`, layers of its
+    PPOConfig `teacher`), acting in [action_dim] (the VAE latent, L)."""
     if c.teacher_network == "gru":
-        t = cfg.teacher
         return HistoryGRU(action_dim=action_dim, entry_size=action_dim + 2, gru_size=c.teacher_gru_size,
-                          hidden_sizes=tuple(t.hidden_sizes), activation=t.activation, init_log_std=t.init_log_std)
-    return networks.make_network(cfg.teacher, action_dim)
+                          hidden_sizes=tuple(teacher.hidden_sizes), activation=teacher.activation,
+                          init_log_std=teacher.init_log_std)
+    return networks.make_network(teacher, action_dim)
 
 
 # ---- the teacher ------------------------------------------------------------------------------
@@ -213,9 +217,9 @@ class Proposal:
     value: jax.Array
 
 
-def observation_size(cfg, action_dim: int) -> int:
-    """k * (action_dim + 2): the teacher's state size."""
-    return cfg.curriculum.history * (action_dim + 2)
+def observation_size(c, action_dim: int) -> int:
+    """k * (action_dim + 2): the teacher's state size (k = c.history)."""
+    return c.history * (action_dim + 2)
 
 
 def action_size(ts: TeacherState) -> int:
@@ -223,23 +227,20 @@ def action_size(ts: TeacherState) -> int:
     return ts.history.latents.shape[-1]
 
 
-def init_teacher(cfg, key: jax.Array, num_slots: int, action_dim: int | None = None,
-                 method: str | None = None) -> TeacherState:
-    """A fresh teacher of `method` (one of TEACHER_METHODS; default cfg.method) over `num_slots`
-    slots, acting in [action_dim] (default: the VAE latent, cfg.vae.latent_dim; PAIRED writes
-    tasks directly). A method built on a teacher names it (gacl_plr's is gacl's)."""
-    method = cfg.method if method is None else method
+def init_teacher(teacher: ppo.PPOConfig, c, key: jax.Array, num_slots: int, action_dim: int,
+                 method: str) -> TeacherState:
+    """A fresh teacher of `method` (one of TEACHER_METHODS; a method built on a teacher names
+    it: gacl_plr's is gacl's) over `num_slots` slots, acting in [action_dim] (the VAE latent;
+    PAIRED writes tasks directly)."""
     v.positive("num_slots", num_slots, integer=True)
-    action_dim = cfg.vae.latent_dim if action_dim is None else action_dim
     v.positive("action_dim", action_dim, integer=True)
-    c = cfg.curriculum
-    ppo.check_batch(cfg.teacher, c.teacher_horizon, num_slots, "teacher")
+    ppo.check_batch(teacher, c.teacher_horizon, num_slots, "teacher")
     switches = teacher_switches(method, c.teacher_mask_grounded)
     agent_key, obs_key = jax.random.split(key)
     history = empty_history(num_slots, c.history, action_dim)
-    obs_size = observation_size(cfg, action_dim)
+    obs_size = observation_size(c, action_dim)
     return TeacherState(
-        agent=ppo.init_agent(cfg.teacher, teacher_network(cfg, action_dim), agent_key, obs_size),
+        agent=ppo.init_agent(teacher, teacher_network(teacher, c, action_dim), agent_key, obs_size),
         history=history,
         buffer=empty_buffer(c.teacher_horizon, num_slots, obs_size, action_dim),
         last_obs=teacher_observation(history, switches, obs_key),
@@ -252,10 +253,10 @@ def bound_latent(bound: float, z: jax.Array) -> jax.Array:
     return jnp.clip(z, -bound, bound)
 
 
-def propose(cfg, ts: TeacherState, key: jax.Array) -> Proposal:
+def propose(teacher: ppo.PPOConfig, c, ts: TeacherState, key: jax.Array) -> Proposal:
     """Sample the teacher's latents for every slot from its policy at ts.last_obs."""
-    z_raw, log_prob, value = ppo.act(cfg.teacher, teacher_network(cfg, action_size(ts)), ts.agent, ts.last_obs, key)
-    return Proposal(obs=ts.last_obs, z_raw=z_raw, z=bound_latent(cfg.curriculum.latent_bound, z_raw), log_prob=log_prob,
+    z_raw, log_prob, value = ppo.act(teacher, teacher_network(teacher, c, action_size(ts)), ts.agent, ts.last_obs, key)
+    return Proposal(obs=ts.last_obs, z_raw=z_raw, z=bound_latent(c.latent_bound, z_raw), log_prob=log_prob,
                     value=value)
 
 
@@ -278,7 +279,7 @@ def where_grounded(grounded: jax.Array, reference, generated):
     return jax.tree.map(select, reference, generated)
 
 
-def observe(cfg, ts: TeacherState, proposal: Proposal, regret: jax.Array, recorded_latent: jax.Array,
+def observe(ts: TeacherState, proposal: Proposal, regret: jax.Array, recorded_latent: jax.Array,
             student_return_norm: jax.Array, grounded: jax.Array, key: jax.Array) -> TeacherState:
     """Close one teacher step: store (s_T, z_raw, reward = regret [S]) in the buffer, push the
     latent that actually ran (recorded_latent [S, L]: the bounded z, or where grounded the
@@ -298,7 +299,7 @@ def observe(cfg, ts: TeacherState, proposal: Proposal, regret: jax.Array, record
                       last_obs=teacher_observation(history, ts.switches, key))
 
 
-def maybe_update(cfg, ts: TeacherState, key: jax.Array) -> tuple[TeacherState, dict]:
+def maybe_update(teacher: ppo.PPOConfig, c, ts: TeacherState, key: jax.Array) -> tuple[TeacherState, dict]:
     """When the buffer holds H_T steps, one PPO update (GAE bootstrapped from the critic at
     ts.last_obs, the newest state) and an empty buffer; otherwise nothing. Returns (ts,
     metrics): ppo.update's metrics (zeros when skipped) and `updated` (float32 [] 0/1).
@@ -307,12 +308,12 @@ def maybe_update(cfg, ts: TeacherState, key: jax.Array) -> tuple[TeacherState, d
     cond whose predicate is batched computes both branches, so every outer step would pay the
     update; this runs it only when some batch member's buffer is full (the members step in
     lockstep, so 1 in H_T steps)."""
-    network = teacher_network(cfg, action_size(ts))
+    network = teacher_network(teacher, c, action_size(ts))
 
     def update(ts):
-        last_value = ppo.value(cfg.teacher, network, ts.agent, ts.last_obs)
+        last_value = ppo.value(teacher, network, ts.agent, ts.last_obs)
         policy_mask = 1.0 - (ts.buffer.grounded & ts.switches.mask_grounded).astype(jnp.float32)
-        agent, metrics = ppo.update(cfg.teacher, network, ts.agent, ts.buffer.transitions, last_value, key,
+        agent, metrics = ppo.update(teacher, network, ts.agent, ts.buffer.transitions, last_value, key,
                                     policy_mask=policy_mask)
         return ts.replace(agent=agent, buffer=ts.buffer.replace(index=jnp.zeros((), jnp.int32))), metrics
 
@@ -322,13 +323,13 @@ def maybe_update(cfg, ts: TeacherState, key: jax.Array) -> tuple[TeacherState, d
     return ts, {**metrics, "updated": full.astype(jnp.float32)}
 
 
-def policy_summary(cfg, ts: TeacherState) -> dict:
+def policy_summary(teacher: ppo.PPOConfig, c, ts: TeacherState) -> dict:
     """What the teacher's policy is now, at its current states ts.last_obs (float32 [] each):
     policy_entropy, the mean entropy of its Gaussians (nats; it falls as the teacher commits), and
     policy_mean_norm, the norm of its mean latent averaged over the slots (0 at initialisation,
     whose output layer is near zero: how far the teacher has moved from the prior's centre)."""
-    network = teacher_network(cfg, action_size(ts))
-    dist, _ = network.apply(ts.agent.params, ppo.normalize(cfg.teacher, ts.agent.obs_stats, ts.last_obs))
+    network = teacher_network(teacher, c, action_size(ts))
+    dist, _ = network.apply(ts.agent.params, ppo.normalize(teacher, ts.agent.obs_stats, ts.last_obs))
     return {"policy_entropy": jnp.mean(dist.entropy()),
             "policy_mean_norm": jnp.linalg.norm(jnp.mean(dist.mean(), axis=0))}
 
