@@ -73,6 +73,7 @@ WITH_ANTAGONIST = ("gacl", "gacl_no_grounding", "gacl_no_task", "gacl_no_perform
 LIMITED_SEED = 50  # the draw of the 50 maps of barn50
 HARD_SEED = 888_000_888  # the pool the hard set is the top decile of
 NUM_TEST = 1000
+SMOKE_TEST_TASKS = 8  # --smoke: a check of the pipeline in minutes on a CPU, not a result
 LEVELS = (0.0, 0.5, 0.75, 1.0)
 POLICY_SEEDS = (0, 1, 2)
 KEPT_DIR = "kept"  # the run's kept students (experiment.export_policy), to commit under benchmarks/data/policies
@@ -213,7 +214,8 @@ def run(args) -> int:
         return 0
     cfg, agents = experiment.load_agents(folder)
     record = {"tasks": {}, "reports": {}}
-    for name, tasks in test_sets(cfg, args.reference, pathlib.Path(args.maps), args.test_tasks).items():
+    num_test = args.test_tasks or (SMOKE_TEST_TASKS if args.smoke else NUM_TEST)
+    for name, tasks in test_sets(cfg, args.reference, pathlib.Path(args.maps), num_test).items():
         report = evaluation.evaluate_student(cfg, agents, jax.random.PRNGKey(1), seed_axis=True, tasks=tasks)
         record["tasks"][name] = report["num_tasks"]
         record["reports"][name] = {k: v for k, v in report.items() if k != "per_seed"} | {
@@ -376,7 +378,8 @@ def main(argv=None) -> int:
                    help="K > 0: further seeds of a run, in METHOD-base-seed-K (tables and plan pool them)")
     r.add_argument("--time-limit", type=float, default=None, metavar="MINUTES")
     r.add_argument("--maps", default=str(DEFAULT_MAPS), help="the real BARN maps (.npz)")
-    r.add_argument("--test-tasks", type=cli.positive_int, default=NUM_TEST, help="tasks per test set")
+    r.add_argument("--test-tasks", type=cli.positive_int, default=None,
+                   help=f"tasks per test set (default: {NUM_TEST}; with --smoke {SMOKE_TEST_TASKS})")
     r.add_argument("--smoke", action="store_true", help="the tiny preset and 2 seeds: checks the pipeline, no result")
     sub.add_parser("tables", help="write tables.md from the evaluated runs")
     sub.add_parser("plan", help="list every run, done or to do")
