@@ -2,7 +2,7 @@
 
 The task is the goal (`PointTask(goal [2])`); the episode starts near the origin, so the goal's
 distance from the origin is the task's difficulty (far goals take more of the time limit). A
-synthetic student env for PPO and curriculum tests: cheap, jittable, auto-resetting to
+synthetic student env for PPO and curriculum tests: cheap, jittable, auto-resetting (envs.base.auto_reset) to
 `state.next_task`, terminating on success and truncating at `episode_length` steps.
 
 obs [4]: goal - position (2), velocity (2). action [2]: force, clipped to [-1, 1].
@@ -16,7 +16,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from gacl_jax.envs.base import State
+from gacl_jax.envs.base import State, auto_reset
 
 
 @struct.dataclass
@@ -73,12 +73,11 @@ class PointMassEnv:
         metrics = {"return": data.episode_return, "length": steps.astype(jnp.float32), "success": success}
 
         rng, reset_key = jax.random.split(state.info["rng"])
+        stepped = State(data=data, obs=final_obs, reward=reward, done=done, metrics=metrics,
+                        info={"truncation": truncation, "final_obs": final_obs, "steps": steps, "rng": rng},
+                        task=state.task, next_task=state.next_task)
         fresh = self.reset(reset_key, state.next_task)
-        data, obs, task = jax.tree.map(lambda new, old: jnp.where(done > 0, new, old),
-                                       (fresh.data, fresh.obs, fresh.task), (data, final_obs, state.task))
-        return State(data=data, obs=obs, reward=reward, done=done, metrics=metrics,
-                     info={"truncation": truncation, "final_obs": final_obs, "steps": data.steps, "rng": rng},
-                     task=task, next_task=state.next_task)
+        return auto_reset(done, stepped, fresh.replace(info=dict(fresh.info, rng=rng)))
 
     def sample_target_tasks(self, key: jax.Array, n: int) -> PointTask:
         return PointTask(goal=jax.random.uniform(key, (n, 2), minval=-self.goal_range, maxval=self.goal_range))
