@@ -35,7 +35,8 @@ seeds 0-2 in `kept/` (`gacl_jax.experiment.export_policy`: config.json and polic
 own, `--base-seed K` (K > 0: keys split from PRNG key K, independent of the first run's), in
 <method>-base-seed-K/ beside it; `plan` counts both and `tables` pools their seeds. `tables` writes `tables.md` (Table I: main methods, Table II: ablations, Table III:
 other curricula; success mean +- std [95 % bootstrap interval] and IQM per test set; student and
-total env steps per row; the difference from Base RL with its interval) and the same as a figure,
+total env steps per row; the difference from Base RL with its interval; each seed's success
+beside its student's largest PPO approx_kl, which shows a collapsed seed) and the same as a figure,
 `tables.png`, from every evaluated run under --results.
 """
 from __future__ import annotations
@@ -75,6 +76,7 @@ HARD_SEED = 888_000_888  # the pool the hard set is the top decile of
 NUM_TEST = 1000
 SMOKE_TEST_TASKS = 8  # --smoke: a check of the pipeline in minutes on a CPU, not a result
 LEVELS = (0.0, 0.5, 0.75, 1.0)
+MAIN_TEST = {"nav": "generated", "quadruped": "level 1"}  # the test set whose per-seed scores tables lists
 POLICY_SEEDS = (0, 1, 2)
 KEPT_DIR = "kept"  # the run's kept students (experiment.export_policy), to commit under benchmarks/data/policies
 
@@ -298,7 +300,7 @@ def tables(args) -> int:
         for reference in REFERENCES[env]:
             for title, methods in (("Table I: main results", MAIN), ("Table II: ablations", ABLATIONS),
                                    ("Table III: other curricula", OTHERS)):
-                rows = []
+                rows, per_seed = [], []
                 for budget in ("student", "total"):
                     for method in methods:
                         if budget == "total" and method in WITH_ANTAGONIST:
@@ -312,6 +314,7 @@ def tables(args) -> int:
                         steps = f"{m['env_steps_student'][last].mean() / 1e6:.1f} M / {m['env_steps_total'][last].mean() / 1e6:.1f} M"
                         label = method + (" (equal total steps)" if budget == "total" else "")
                         rows.append((label, seed_count(records), steps, pooled_reports(records)))
+                        per_seed.append(f"- {label}: " + per_seed_summary(results, env, reference, budget, method))
                 if not rows or (methods is not MAIN and {label for label, *_ in rows} <= {"gacl"}):
                     continue  # nothing, or only Table I's gacl row again
                 found += len(rows)
@@ -328,13 +331,35 @@ def tables(args) -> int:
                           + " | " + " | ".join(_difference_cell(r[n], None if label == "base" else base.get(n))
                                                if n in r else "" for n in names) + " |"
                           for label, seeds, steps, r in rows]
-                lines.append("")
+                lines += ["", f"Per seed: success on {MAIN_TEST[env]}, and in brackets the student's largest PPO approx_kl in",
+                          "training and its outer step (a collapsed seed shows as a low success beside a large KL):", ""]
+                lines += per_seed + [""]
     if not found:
         raise SystemExit(f"error: no evaluated run under {results} (run `protocol.py run` first)")
     (results / "tables.md").write_text("\n".join(lines))
     figure(panels, results / "tables.png")
     print("\n".join(lines))
     return 0
+
+
+def per_seed_summary(results: pathlib.Path, env: str, reference: str, budget: str, method: str) -> str:
+    """'0.954 (KL 0.57 @ 262), ...' over the seeds of every evaluated run of the method (base
+    seed 0's first): each seed's success on MAIN_TEST[env], with the largest approx_kl of its
+    student's PPO updates and the outer step of it (from the run's metrics; left out where they
+    lack it)."""
+    from gacl_jax.experiment import find_metrics, read_metrics
+
+    parts = []
+    for base_seed, record in evaluated_runs(results, env, reference, budget, method):
+        m = read_metrics(find_metrics(run_folder(results, env, reference, budget, method, base_seed)))
+        for seed, success in enumerate(record["reports"][MAIN_TEST[env]]["per_seed"]["success"]):
+            rows = m["seed"].astype(int) == seed
+            if "student/approx_kl" not in m or not rows.any():
+                parts.append(f"{success:.3f}")
+                continue
+            kl = m["student/approx_kl"][rows]
+            parts.append(f"{success:.3f} (KL {kl.max():.2g} @ {int(m['step'][rows][kl.argmax()])})")
+    return ", ".join(parts)
 
 
 def plan(args) -> int:

@@ -176,16 +176,21 @@ def test_protocol_smoke_run_evaluates_keeps_and_tabulates(tmp_path, barn_npz):
     assert "| base | " in (tmp_path / "tables.md").read_text()
 
 
-def _fake_run(protocol, results, method, successes, base_seed=0):
-    """An evaluated run of `method` (nav, barn250, equal student steps) with these per-seed successes."""
+def _fake_run(protocol, results, method, successes, base_seed=0, kl=None):
+    """An evaluated run of `method` (nav, barn250, equal student steps) with these per-seed
+    successes, over two outer steps; `kl` [seed][step]: the student's approx_kl in its metrics."""
     from gacl_jax.evaluation import report
 
     folder = protocol.run_folder(results, "nav", "barn250", "student", method, base_seed)
     folder.mkdir(parents=True)
     record = {"tasks": {"generated": 10}, "reports": {"generated": report({"success": list(successes)}, 10)}}
     (folder / "evaluation.json").write_text(json.dumps(record))
-    (folder / "metrics.csv").write_text("step,seed,env_steps_student,env_steps_total\n"
-                                        + "".join(f"1,{s},100,200\n" for s in range(len(successes))))
+    if kl is None:
+        (folder / "metrics.csv").write_text("step,seed,env_steps_student,env_steps_total\n"
+                                            + "".join(f"1,{s},100,200\n" for s in range(len(successes))))
+    else:
+        (folder / "metrics.csv").write_text("step,seed,env_steps_student,env_steps_total,student/approx_kl\n" + "".join(
+            f"{t + 1},{s},{100 * (t + 1)},{200 * (t + 1)},{kl[s][t]}\n" for t in range(2) for s in range(len(successes))))
 
 
 def test_protocol_pools_a_runs_further_seeds_and_plans_the_missing_ones(tmp_path, capsys):
@@ -197,7 +202,7 @@ def test_protocol_pools_a_runs_further_seeds_and_plans_the_missing_ones(tmp_path
     assert "short  python experiments/protocol.py run --env nav --reference barn250 --budget student " \
            "--method gacl --time-limit 7 --seeds 2 --base-seed 1   (3 of 5 seeds)" in plan
     assert "done   python experiments/protocol.py run --env nav --reference barn250 --budget student --method base " in plan
-    _fake_run(protocol, tmp_path, "gacl", [0.9, 1.0], base_seed=1)
+    _fake_run(protocol, tmp_path, "gacl", [0.9, 1.0], base_seed=1, kl=[[0.01, 6.5], [0.3, 0.02]])
     assert protocol.run_folder(tmp_path, "nav", "barn250", "student", "gacl", 1).name == "gacl-base-seed-1"
     protocol.main(["--results", str(tmp_path), "plan"])
     assert "done   python experiments/protocol.py run --env nav --reference barn250 --budget student --method gacl " \
@@ -206,3 +211,5 @@ def test_protocol_pools_a_runs_further_seeds_and_plans_the_missing_ones(tmp_path
     table = (tmp_path / "tables.md").read_text()
     # the five seeds pooled: mean 0.8, std sqrt(0.02), 30 points above base
     assert "| gacl | 5 | 0.0 M / 0.0 M | 0.800 ± 0.141 " in table and "| +30.0 [" in table
+    # per seed, base seed 0's run first; the further run's metrics name each seed's largest KL and its step
+    assert "- gacl: 0.600, 0.700, 0.800, 0.900 (KL 6.5 @ 2), 1.000 (KL 0.3 @ 1)" in table
