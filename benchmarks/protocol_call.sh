@@ -7,6 +7,9 @@
 #   PROTOCOL_SEEDS=2 bash benchmarks/protocol_call.sh nav/barn250/student/gacl/1   # 2 further seeds, base seed 1
 # A fifth field K > 0 runs further seeds of a run under base seed K (protocol.py's --base-seed; its
 # folder is METHOD-base-seed-K, which `protocol.py tables` pools with METHOD's seeds; no kept students).
+# PROTOCOL_SET="FIELD=VALUE ..." with PROTOCOL_TAG=NAME makes each an investigation run (protocol.py's
+# --set/--tag: folder METHOD[-base-seed-K]-NAME, left out of tables and plan; no kept students), e.g.
+#   PROTOCOL_SET=student.target_kl=0.05 PROTOCOL_TAG=kl005 bash benchmarks/protocol_call.sh nav/barn250/student/gacl/1
 # PROTOCOL_MINUTES (default 6.5) bounds each run's training; PROTOCOL_SEEDS overrides the seeds;
 # PROTOCOL_SMOKE=1 runs the tiny preset (a check of the call on a CPU, no result).
 # What comes back in $OUT, per run: <env>_<reference>_<budget>_<method>.log and .tar.gz; unpack
@@ -20,11 +23,13 @@ for run in "$@"; do
   IFS=/ read -r env reference budget method base_seed <<< "$run"
   base_seed=${base_seed:-0}
   run_name=$method; [ "$base_seed" != 0 ] && run_name=$method-base-seed-$base_seed
+  sets=(); for item in ${PROTOCOL_SET:-}; do sets+=(--set "$item"); done
+  [ -n "${PROTOCOL_TAG:-}" ] && run_name=$run_name-$PROTOCOL_TAG && sets+=(--tag "$PROTOCOL_TAG")
   name=${env}_${reference}_${budget}_${run_name}
   folder=runs/protocol/$env/$reference/$budget/$run_name
   stage $name 560 python3 experiments/protocol.py --results runs/protocol run --env $env --reference $reference \
     --budget $budget --method $method --base-seed $base_seed --maps .barn/barn_train.npz \
-    --time-limit ${PROTOCOL_MINUTES:-6.5} ${PROTOCOL_SEEDS:+--seeds $PROTOCOL_SEEDS} ${PROTOCOL_SMOKE:+--smoke}
+    --time-limit ${PROTOCOL_MINUTES:-6.5} ${PROTOCOL_SEEDS:+--seeds $PROTOCOL_SEEDS} ${PROTOCOL_SMOKE:+--smoke} ${sets[@]+"${sets[@]}"}
   if [ -f $folder/evaluation.json ]; then
     data=benchmarks/data/protocol/$env/$reference/$budget/$run_name
     mkdir -p $data

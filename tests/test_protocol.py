@@ -176,12 +176,12 @@ def test_protocol_smoke_run_evaluates_keeps_and_tabulates(tmp_path, barn_npz):
     assert "| base | " in (tmp_path / "tables.md").read_text()
 
 
-def _fake_run(protocol, results, method, successes, base_seed=0, kl=None):
+def _fake_run(protocol, results, method, successes, base_seed=0, kl=None, tag=None):
     """An evaluated run of `method` (nav, barn250, equal student steps) with these per-seed
     successes, over two outer steps; `kl` [seed][step]: the student's approx_kl in its metrics."""
     from gacl_jax.evaluation import report
 
-    folder = protocol.run_folder(results, "nav", "barn250", "student", method, base_seed)
+    folder = protocol.run_folder(results, "nav", "barn250", "student", method, base_seed, tag)
     folder.mkdir(parents=True)
     record = {"tasks": {"generated": 10}, "reports": {"generated": report({"success": list(successes)}, 10)}}
     (folder / "evaluation.json").write_text(json.dumps(record))
@@ -203,6 +203,8 @@ def test_protocol_pools_a_runs_further_seeds_and_plans_the_missing_ones(tmp_path
            "--method gacl --time-limit 7 --seeds 2 --base-seed 1   (3 of 5 seeds)" in plan
     assert "done   python experiments/protocol.py run --env nav --reference barn250 --budget student --method base " in plan
     _fake_run(protocol, tmp_path, "gacl", [0.9, 1.0], base_seed=1, kl=[[0.01, 6.5], [0.3, 0.02]])
+    _fake_run(protocol, tmp_path, "gacl", [0.0] * 5, tag="kl005")  # investigation runs stay out of plan and tables
+    _fake_run(protocol, tmp_path, "gacl", [0.0] * 2, base_seed=1, tag="kl005")
     assert protocol.run_folder(tmp_path, "nav", "barn250", "student", "gacl", 1).name == "gacl-base-seed-1"
     protocol.main(["--results", str(tmp_path), "plan"])
     assert "done   python experiments/protocol.py run --env nav --reference barn250 --budget student --method gacl " \
@@ -213,3 +215,24 @@ def test_protocol_pools_a_runs_further_seeds_and_plans_the_missing_ones(tmp_path
     assert "| gacl | 5 | 0.0 M / 0.0 M | 0.800 ± 0.141 " in table and "| +30.0 [" in table
     # per seed, base seed 0's run first; the further run's metrics name each seed's largest KL and its step
     assert "- gacl: 0.600, 0.700, 0.800, 0.900 (KL 6.5 @ 2), 1.000 (KL 0.3 @ 1)" in table
+
+
+def test_investigation_runs_change_the_setting_in_a_folder_of_their_own(tmp_path):
+    protocol = scripts.load("protocol")
+    assert protocol.config("nav", "gacl", "student", overrides={"student.target_kl": "0.05"}).student.target_kl == 0.05
+    assert protocol.config("nav", "gacl", "student").student.target_kl is None
+    assert protocol.run_folder(tmp_path, "nav", "barn250", "student", "gacl", 1, "kl005").name == "gacl-base-seed-1-kl005"
+    run = ["--results", str(tmp_path), "run", "--env", "nav", "--method", "base"]
+    with pytest.raises(SystemExit, match="--set and --tag go together"):
+        protocol.main(run + ["--set", "student.target_kl=0.05"])
+    with pytest.raises(SystemExit, match="--tag: letters, digits"):
+        protocol.main(run + ["--set", "student.target_kl=0.05", "--tag", "a/b"])
+    with pytest.raises(SystemExit, match="--set: .*no_such_field"):
+        protocol.main(run + ["--set", "student.no_such_field=1", "--tag", "x"])
+    # resuming a tagged run under another value of its --set field is refused, naming both values
+    folder = protocol.run_folder(tmp_path, "nav", "barn250", "student", "base", tag="kl005")
+    folder.mkdir(parents=True)
+    saved = scripts.ROOT / "benchmarks" / "data" / "protocol" / "nav" / "barn250" / "total" / "base" / "config.json"
+    (folder / "config.json").write_text(saved.read_text())
+    with pytest.raises(SystemExit, match="holds a run with None, not 0.05"):
+        protocol.main(run + ["--set", "student.target_kl=0.05", "--tag", "kl005"])
