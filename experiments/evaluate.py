@@ -72,6 +72,9 @@ def main(argv=None) -> int:
                    help="env when no run is given (controllers only); else taken from the runs")
     p.add_argument("--tasks", type=cli.positive_int, default=1000, help="held-out generated tasks")
     p.add_argument("--maps", default=None, help=".npz of maps to evaluate on instead (BARN format)")
+    p.add_argument("--drop-unsolvable", action="store_true",
+                   help="--maps: leave out (with a warning naming them) the maps that no path crosses for the "
+                        "robot's radius, instead of refusing the file")
     p.add_argument("--controllers", action="store_true", help="navigation: also straight_line and path_follower")
     p.add_argument("--level", type=float, action="append", default=None,
                    help="quadruped: evaluate at this terrain difficulty level in [0, 1] (repeatable)")
@@ -111,7 +114,12 @@ def main(argv=None) -> int:
         if args.maps:
             from gacl_jax.tasks.reference import load_reference
 
-            tasks, source = load_reference(args.maps), args.maps
+            from gacl_jax.validation import TaskError
+
+            try:
+                tasks, source = load_reference(args.maps, drop_unsolvable=args.drop_unsolvable), args.maps
+            except TaskError as e:
+                raise SystemExit(f"error: --maps: {str(e).replace('drop_unsolvable=True', '--drop-unsolvable')}") from None
         else:
             try:
                 tasks = ev.held_out_tasks(base_cfg, args.tasks, level=level)

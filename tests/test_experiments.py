@@ -458,3 +458,20 @@ def test_a_config_saved_before_a_field_was_added_loads_with_the_value_it_ran_wit
     (old / experiment.CONFIG_FILE).write_text(json.dumps(record))
     with pytest.raises(experiment.RunFolderError, match=r"config\.nav\.v_max missing"):
         experiment.load_run_config(old)
+
+
+def test_evaluate_maps_refuses_an_unsolvable_map_unless_told_to_drop_it(tmp_path, capsys):
+    """Maps a user brings may hold one that the robot cannot cross: evaluate.py names it and the
+    flag that leaves it out; with the flag it evaluates the rest."""
+    tasks = barn.generate(jax.random.PRNGKey(0), 2)
+    grids = np.asarray(tasks.grid).copy()
+    grids[1, :, 15] = 1  # a wall across the field: no path
+    maps = tmp_path / "maps.npz"
+    np.savez(maps, grids=grids)
+    evaluate = scripts.load("evaluate")
+    with pytest.raises(SystemExit, match=r"1 of 2 maps .* indices \[1\] \(--drop-unsolvable drops them\)"):
+        evaluate.main(["--env", "nav", "--controllers", "--maps", str(maps)])
+    with pytest.warns(UserWarning, match=r"indices \[1\]; dropped"):
+        assert evaluate.main(["--env", "nav", "--controllers", "--maps", str(maps), "--drop-unsolvable",
+                              "--json", str(tmp_path / "e.json")]) == 0
+    assert json.loads((tmp_path / "e.json").read_text())["num_tasks"] == [1]
