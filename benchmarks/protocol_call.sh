@@ -16,7 +16,9 @@
 # the archive in the repo root (tar xzf NAME.tar.gz): a finished run's config.json, metrics.csv.gz,
 # evaluation.json and log go to benchmarks/data/protocol/<run>/ and its kept students to
 # benchmarks/data/policies/<env>-<reference>-<budget>-<method>/; an unfinished run comes back
-# whole under runs/protocol/<run>/ (its checkpoint), to carry into the next call, which resumes it.
+# whole under runs/protocol/<run>/ (its checkpoint), to carry into the next call, which resumes it;
+# one whose checkpoint is over 15 MiB (the quadruped's with an antagonist) comes back without it,
+# and resumes only on the same warm machine (runs/ stays there between calls).
 set -u
 . benchmarks/device_prelude.sh || exit 1
 for run in "$@"; do
@@ -30,19 +32,25 @@ for run in "$@"; do
   stage $name 560 python3 experiments/protocol.py --results runs/protocol run --env $env --reference $reference \
     --budget $budget --method $method --base-seed $base_seed --maps .barn/barn_train.npz \
     --time-limit ${PROTOCOL_MINUTES:-6.5} ${PROTOCOL_SEEDS:+--seeds $PROTOCOL_SEEDS} ${PROTOCOL_SMOKE:+--smoke} ${sets[@]+"${sets[@]}"}
+  [ -d $folder ] && cat "$OUT/$name.log" >> $folder/calls.log  # every call's log of the run, resumed ones too
   if [ -f $folder/evaluation.json ]; then
     data=benchmarks/data/protocol/$env/$reference/$budget/$run_name
     mkdir -p $data
     cp $folder/config.json $folder/evaluation.json $data/ && gzip -9nc $folder/metrics.csv > $data/metrics.csv.gz
-    cp "$OUT/$name.log" $data/train.log
+    cp $folder/calls.log $data/train.log
     kept=()
     if [ -d $folder/kept ]; then
       policies=benchmarks/data/policies/$env-$reference-$budget-$method
       mkdir -p $policies && cp $folder/kept/config.json $folder/kept/policy.npz $policies/ && kept=($policies)
     fi
     tar czf "$OUT/$name.tar.gz" $data "${kept[@]}"
-  else
+  elif [ -d $folder ]; then
     tar czf "$OUT/$name.tar.gz" $folder
+    if [ "$(stat -c %s "$OUT/$name.tar.gz")" -gt $((15 * 1024 * 1024)) ]; then  # over what a call brings back
+      echo "=== $name: unfinished, and its checkpoint is too large to come back: run the same command again on" \
+        "this warm machine to resume it; what comes back is its progress (config, metrics, logs)"
+      tar czf "$OUT/$name.tar.gz" --exclude=checkpoints --exclude=snapshots --exclude=policy --exclude=tensorboard $folder
+    fi
   fi
 done
 ls -la "$OUT"
