@@ -118,8 +118,8 @@ def main(argv=None) -> int:
 
             try:
                 tasks, source = load_reference(args.maps, drop_unsolvable=args.drop_unsolvable), args.maps
-            except TaskError as e:
-                raise SystemExit(f"error: --maps: {str(e).replace('drop_unsolvable=True', '--drop-unsolvable')}") from None
+            except TaskError as e:  # the library's advice in the script's words
+                raise TaskError(str(e).replace("drop_unsolvable=True", "--drop-unsolvable")) from None
         else:
             try:
                 tasks = ev.held_out_tasks(base_cfg, args.tasks, level=level)
