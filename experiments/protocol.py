@@ -282,29 +282,41 @@ def _difference_cell(report: dict, base: dict | None) -> str:
 
 
 def figure(panels: list, path: pathlib.Path) -> None:
-    """One row per (env, T_real), one column per test set: each row's methods' success per seed
-    (dots) with the mean and its 95 % bootstrap interval (bar)."""
+    """One row per (env, T_real, table), one column per test set: each row's methods' success per
+    seed (dots) with the mean and its 95 % bootstrap interval (bar). The x range spans at least
+    0.05, so that a spread of a few tenths of a point does not fill a panel."""
     from gacl_jax import viz  # noqa: F401  (selects matplotlib's Agg backend)
     import matplotlib.pyplot as plt
 
     columns = max(len(rows[0][3]) for _, rows in panels)
-    fig, axes = plt.subplots(len(panels), columns, figsize=(3.2 * columns, 0.45 * max(len(r) for _, r in panels) * len(panels) + 1.2 * len(panels)),
-                             squeeze=False)
+    height = sum(0.32 * len(rows) + 1.0 for _, rows in panels)
+    fig, axes = plt.subplots(len(panels), columns, figsize=(2.0 + 2.8 * columns, height), squeeze=False,
+                             sharey="row", gridspec_kw={"height_ratios": [len(rows) + 2 for _, rows in panels]})
     for (title, rows), row_axes in zip(panels, axes):
-        for ax, name in zip(row_axes, rows[0][3]):
+        for column, (ax, name) in enumerate(zip(row_axes, rows[0][3])):
+            values = []
             for i, (label, _, _, reports) in enumerate(rows):
                 if name not in reports:
                     continue
                 r = reports[name]
                 lo, hi = r["ci95"]["success"]
-                ax.plot(r["per_seed"]["success"], [i] * len(r["per_seed"]["success"]), "o", ms=3, alpha=0.5, color="grey")
+                seeds = r["per_seed"]["success"]
+                values += list(seeds) + [lo, hi]
+                ax.plot(seeds, [i] * len(seeds), "o", ms=3, alpha=0.5, color="grey")
                 ax.errorbar(r["mean"]["success"], i, xerr=[[r["mean"]["success"] - lo], [hi - r["mean"]["success"]]],
                             fmt="s", color="C3" if label.startswith("gacl") else "C0", capsize=3)
+            low, high = min(values), max(values)
+            pad = max(0.05 - (high - low), 0.0) / 2 + 0.05 * (high - low)
+            ax.set_xlim(max(low - pad, -0.005), min(high + pad, 1.005))
             ax.set_yticks(range(len(rows)), [label for label, *_ in rows])
-            ax.invert_yaxis()
-            ax.set_title(f"{title}\n{name}", fontsize=9)
-            ax.set_xlabel("success")
+            ax.set_ylim(len(rows) - 0.5, -0.5)
+            ax.set_title(name, fontsize=9)
             ax.grid(axis="x", alpha=0.3)
+            ax.tick_params(labelsize=8)
+            if column == 0:
+                ax.annotate(title, xy=(0.0, 1.0), xycoords="axes fraction", xytext=(0, 18), textcoords="offset points",
+                            fontsize=9, fontweight="bold", ha="left", va="bottom")
+        row_axes[0].set_xlabel("success", fontsize=8)
         for ax in row_axes[len(rows[0][3]):]:
             ax.axis("off")
     fig.tight_layout()
