@@ -200,7 +200,9 @@ def test_protocol_pools_a_runs_further_seeds_and_plans_the_missing_ones(tmp_path
     protocol.main(["--results", str(tmp_path), "plan"])
     plan = capsys.readouterr().out
     assert "short  python experiments/protocol.py run --env nav --reference barn250 --budget student " \
-           "--method gacl --time-limit 7 --seeds 2 --base-seed 1   (3 of 5 seeds)" in plan
+           "--method gacl --time-limit 7 --seeds 2 --base-seed 1   (3 of 5 seeds)" \
+           "   # device: PROTOCOL_SEEDS=2 bash benchmarks/protocol_call.sh nav/barn250/student/gacl/1" in plan
+    assert "--method clutr --time-limit 7   # device: bash benchmarks/protocol_call.sh nav/barn250/student/clutr" in plan
     assert "done   python experiments/protocol.py run --env nav --reference barn250 --budget student --method base " in plan
     _fake_run(protocol, tmp_path, "gacl", [0.9, 1.0], base_seed=1, kl=[[0.01, 6.5], [0.3, 0.02]])
     _fake_run(protocol, tmp_path, "gacl", [0.0] * 5, tag="kl005")  # investigation runs stay out of plan and tables
@@ -236,3 +238,15 @@ def test_investigation_runs_change_the_setting_in_a_folder_of_their_own(tmp_path
     (folder / "config.json").write_text(saved.read_text())
     with pytest.raises(SystemExit, match="holds a run with None, not 0.05"):
         protocol.main(run + ["--set", "student.target_kl=0.05", "--tag", "kl005"])
+
+
+def test_a_script_piped_into_a_reader_that_stops_early_ends_quietly(tmp_path):
+    """`protocol.py plan | true`: the reader is gone before the script's first line (it imports
+    for seconds first), and the script ends without a BrokenPipeError traceback."""
+    import subprocess
+    import sys
+
+    script = scripts.ROOT / "experiments" / "protocol.py"
+    done = subprocess.run(f"'{sys.executable}' '{script}' plan | true", shell=True, capture_output=True, text=True,
+                          timeout=120, env={**__import__("os").environ, "JAX_PLATFORMS": "cpu"})
+    assert "Traceback" not in done.stderr and "BrokenPipe" not in done.stderr, done.stderr

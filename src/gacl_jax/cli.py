@@ -20,6 +20,7 @@ import inspect
 import math
 import os
 import pathlib
+import sys
 
 from gacl_jax.validation import GaclError
 
@@ -48,7 +49,8 @@ def entry_point(main):
     """`main(argv)` of a script, with the library's own errors (`gacl_jax.GaclError`: a bad config,
     task, file, checkpoint or run folder, a run that went non-finite) ending it as one line on
     stderr, `<script>: <error class>: <message>`, and exit status 1 (`SystemExit`). Any other
-    exception keeps its traceback: it is a bug."""
+    exception keeps its traceback: it is a bug. Output piped into a reader that stops early
+    (`| head`) ends the script quietly."""
     script = pathlib.Path(inspect.getfile(main)).name
 
     @functools.wraps(main)
@@ -57,6 +59,9 @@ def entry_point(main):
             return main(argv)
         except GaclError as e:
             raise SystemExit(f"{script}: {type(e).__name__}: {e}") from None
+        except BrokenPipeError:  # its reader left (`| head`): stop quietly, as a Unix tool does
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # (the Python docs' recipe)
+            raise SystemExit(1) from None
 
     return wrapped
 
