@@ -210,7 +210,8 @@ def run(args) -> int:
     from gacl_jax.config import parse_overrides
 
     try:
-        cfg = config(args.env, args.method, args.budget, args.smoke, parse_overrides(args.set))
+        overrides = parse_overrides(args.set)
+        cfg = config(args.env, args.method, args.budget, args.smoke, overrides)
     except ValueError as e:
         raise SystemExit(f"error: --set: {e}") from None
     seeds = args.seeds or (2 if args.smoke else SIZES[args.env]["seeds"])
@@ -220,7 +221,7 @@ def run(args) -> int:
           "per seed)", flush=True)
     if (folder / experiment.CONFIG_FILE).is_file():
         saved = gj.Config.from_dict(experiment.load_run_config(folder)["config"]).to_dict()
-        for dotted in parse_overrides(args.set):
+        for dotted in overrides:
             want, have = cfg.to_dict(), saved
             for part in dotted.split("."):
                 want, have = want[part], have[part]
@@ -347,13 +348,14 @@ def tables(args) -> int:
                         folder = run_folder(results, env, reference, budget, method)
                         if not (folder / "evaluation.json").is_file():
                             continue  # the row's steps are read from base seed 0's run
-                        records = [r for _, r in evaluated_runs(results, env, reference, budget, method)]
-                        m = read_metrics(find_metrics(folder))
+                        runs = [(record, read_metrics(find_metrics(run_folder(results, env, reference, budget, method, k))))
+                                for k, record in evaluated_runs(results, env, reference, budget, method)]
+                        records, m = [record for record, _ in runs], runs[0][1]  # steps: base seed 0's run
                         last = m["step"] == m["step"].max()
                         steps = f"{m['env_steps_student'][last].mean() / 1e6:.1f} M / {m['env_steps_total'][last].mean() / 1e6:.1f} M"
                         label = method + (" (equal total steps)" if budget == "total" else "")
                         rows.append((label, seed_count(records), steps, pooled_reports(records)))
-                        per_seed.append(f"- {label}: " + per_seed_summary(results, env, reference, budget, method))
+                        per_seed.append(f"- {label}: " + per_seed_summary(runs, MAIN_TEST[env]))
                 if not rows or (methods is not MAIN and {label for label, *_ in rows} <= {"gacl"}):
                     continue  # nothing, or only Table I's gacl row again
                 found += len(rows)
@@ -381,17 +383,14 @@ def tables(args) -> int:
     return 0
 
 
-def per_seed_summary(results: pathlib.Path, env: str, reference: str, budget: str, method: str) -> str:
-    """'0.954 (KL 0.57 @ 262), ...' over the seeds of every evaluated run of the method (base
-    seed 0's first): each seed's success on MAIN_TEST[env], with the largest approx_kl of its
-    student's PPO updates and the outer step of it (from the run's metrics; left out where they
+def per_seed_summary(runs: list, test_set: str) -> str:
+    """'0.954 (KL 0.57 @ 262), ...' over the seeds of a method's evaluated runs [(evaluation
+    record, metrics)], base seed 0's first: each seed's success on `test_set`, with the largest
+    approx_kl of its student's PPO updates and the outer step of it (left out where the metrics
     lack it)."""
-    from gacl_jax.experiment import find_metrics, read_metrics
-
     parts = []
-    for base_seed, record in evaluated_runs(results, env, reference, budget, method):
-        m = read_metrics(find_metrics(run_folder(results, env, reference, budget, method, base_seed)))
-        for seed, success in enumerate(record["reports"][MAIN_TEST[env]]["per_seed"]["success"]):
+    for record, m in runs:
+        for seed, success in enumerate(record["reports"][test_set]["per_seed"]["success"]):
             rows = m["seed"].astype(int) == seed
             if "student/approx_kl" not in m or not rows.any():
                 parts.append(f"{success:.3f}")
