@@ -1,0 +1,86 @@
+"""Slims the wheelhouse of ../shared/tools/gpu-wheelhouse.sh to what device calls import.
+
+Usage (repo root; .whl is git-ignored and carried by every device call):
+    bash ../shared/tools/gpu-wheelhouse.sh .whl && python benchmarks/device_wheels.py .whl
+
+Everything that travels to the device (tracked files, the carried wheels and maps) must fit its
+64 MiB, and the committed data and kept policies grow with every protocol row. Nothing on the
+device renders or runs MuJoCo's own tests, so this drops:
+- the wheels of the viewer and GL bindings (mujoco-studio*, pyopengl, glfw): `import mujoco`, mjx,
+  brax and distrax need none of them (tests/test_benchmarks.py checks it);
+- MuJoCo MJX's test models and meshes (mujoco/mjx/test_data/, read only by its test utilities);
+- TensorFlow Probability's NumPy substrate (distrax imports the JAX one, which never imports it).
+Stripped wheels keep their name and version and get a RECORD without the dropped files, so pip
+installs them as before. Running it again changes nothing.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import tempfile
+import zipfile
+from pathlib import Path
+
+DROPPED_WHEELS = ("mujoco_studio", "pyopengl", "PyOpenGL", "glfw")
+STRIPPED_FOLDERS = {
+    "mujoco_mjx": ("mujoco/mjx/test_data/",),
+    "tfp_nightly": ("tensorflow_probability/substrates/numpy/",),
+}
+
+
+def strip_wheel(wheel: Path, folders: tuple[str, ...]) -> int:
+    """Rewrites `wheel` without the files under `folders` (and their RECORD lines); returns the
+    number of files dropped (0 leaves the wheel untouched)."""
+    with zipfile.ZipFile(wheel) as source:
+        infos = source.infolist()
+        dropped = [i for i in infos if i.filename.startswith(folders)]
+        if not dropped:
+            return 0
+        gone = {i.filename for i in dropped}
+        fd, temporary = tempfile.mkstemp(dir=wheel.parent, suffix=".whl.part")
+        os.close(fd)
+        try:
+            with zipfile.ZipFile(temporary, "w", zipfile.ZIP_DEFLATED) as target:
+                for info in infos:
+                    if info.filename in gone:
+                        continue
+                    data = source.read(info)
+                    if info.filename.endswith(".dist-info/RECORD"):
+                        lines = data.decode().splitlines(keepends=True)
+                        data = "".join(line for line in lines if line.split(",", 1)[0] not in gone).encode()
+                    target.writestr(info, data, compress_type=zipfile.ZIP_DEFLATED)
+            os.replace(temporary, wheel)  # atomic: an interrupted run leaves the old wheel
+        finally:
+            if os.path.exists(temporary):
+                os.remove(temporary)
+    return len(dropped)
+
+
+def slim(folder: Path) -> None:
+    wheels = sorted(folder.glob("*.whl"))
+    if not wheels:
+        raise SystemExit(f"{folder}: no wheels; make them with ../shared/tools/gpu-wheelhouse.sh {folder}")
+    before = sum(w.stat().st_size for w in wheels)
+    for wheel in wheels:
+        if wheel.name.startswith(DROPPED_WHEELS):
+            wheel.unlink()
+            print(f"dropped {wheel.name}")
+            continue
+        for project, folders in STRIPPED_FOLDERS.items():
+            if wheel.name.startswith(project + "-"):
+                count = strip_wheel(wheel, folders)
+                if count:
+                    print(f"stripped {count} files of {', '.join(folders)} from {wheel.name}")
+    after = sum(w.stat().st_size for w in folder.glob("*.whl"))
+    print(f"{folder}: {before / 2**20:.1f} MiB -> {after / 2**20:.1f} MiB")
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("folder", nargs="?", default=".whl", type=Path, help="the wheelhouse (default .whl)")
+    slim(parser.parse_args(argv).folder)
+
+
+if __name__ == "__main__":
+    main()
