@@ -275,10 +275,10 @@ def difference_interval(x, y, resamples: int = 2000) -> tuple[float, float, floa
     return float(x.mean() - y.mean()), float(np.percentile(diffs, 2.5)), float(np.percentile(diffs, 97.5))
 
 
-def _difference_cell(report: dict, base: dict | None) -> str:
-    if base is None or report is base:
+def _difference_cell(report: dict, versus: dict | None) -> str:
+    if versus is None:
         return ""
-    d, lo, hi = difference_interval(report["per_seed"]["success"], base["per_seed"]["success"])
+    d, lo, hi = difference_interval(report["per_seed"]["success"], versus["per_seed"]["success"])
     return f"{100 * d:+.1f} [{100 * lo:+.1f}, {100 * hi:+.1f}]"
 
 
@@ -333,13 +333,15 @@ def tables(args) -> int:
              "Success on each test set: mean ± std over seeds [95 % bootstrap interval of the mean] and the",
              "interquartile mean. Student / total env steps are per seed. 'vs base': the difference of",
              "mean success from Base RL at equal student env steps on each test set, in points, with its",
-             "95 % bootstrap interval. The same in a figure: tables.png.", ""]
+             "95 % bootstrap interval; in Table II (ablations) 'vs gacl', from the full method, so that",
+             "each row reads as what leaving its part out costs. The same in a figure: tables.png.", ""]
     found = 0
     panels = []
     for env in SIZES:
         for reference in REFERENCES[env]:
-            for title, methods in (("Table I: main results", MAIN), ("Table II: ablations", ABLATIONS),
-                                   ("Table III: other curricula", OTHERS)):
+            for title, methods, versus in (("Table I: main results", MAIN, "base"),
+                                           ("Table II: ablations", ABLATIONS, "gacl"),
+                                           ("Table III: other curricula", OTHERS, "base")):
                 rows, per_seed = [], []
                 for budget in ("student", "total"):
                     for method in methods:
@@ -361,17 +363,22 @@ def tables(args) -> int:
                 found += len(rows)
                 panels.append((f"{env}, {reference}: {title.split(':')[0]}", rows))
                 names = list(rows[0][3])
-                base_records = [r for _, r in evaluated_runs(results, env, reference, "student", "base")]
-                base = pooled_reports(base_records) if base_records else {}
+                versus_records = [r for _, r in evaluated_runs(results, env, reference, "student", versus)]
+                versus_report = pooled_reports(versus_records) if versus_records else {}
                 lines += [f"## {env}, T_real = {reference}: {title}", "",
                           "| method | seeds | student / total env steps | "
                           + " | ".join(f"success, {n}" for n in names) + " | "
-                          + " | ".join(f"vs base, {n}" for n in names) + " |",
+                          + " | ".join(f"vs {versus}, {n}" for n in names) + " |",
                           "| --- | --- | --- |" + " --- |" * (2 * len(names))]
                 lines += [f"| {label} | {seeds} | {steps} | " + " | ".join(_cell(r[n]) if n in r else "" for n in names)
-                          + " | " + " | ".join(_difference_cell(r[n], None if label == "base" else base.get(n))
+                          + " | " + " | ".join(_difference_cell(r[n], None if label == versus else versus_report.get(n))
                                                if n in r else "" for n in names) + " |"
                           for label, seeds, steps, r in rows]
+                primary = {label: r for label, _, _, r in rows}
+                if methods is MAIN and {"gacl", "clutr"} <= set(primary):  # the paper's other claim
+                    lines += ["", "gacl vs clutr, in points [95 % interval]: " + ", ".join(
+                        f"{n} {_difference_cell(primary['gacl'][n], primary['clutr'][n])}"
+                        for n in names if n in primary["gacl"] and n in primary["clutr"])]
                 lines += ["", f"Per seed: success on {MAIN_TEST[env]}, and in brackets the student's largest PPO approx_kl in",
                           "training and its outer step (a collapsed seed shows as a low success beside a large KL):", ""]
                 lines += per_seed + [""]

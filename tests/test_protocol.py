@@ -176,12 +176,12 @@ def test_protocol_smoke_run_evaluates_keeps_and_tabulates(tmp_path, barn_npz):
     assert "| base | " in (tmp_path / "tables.md").read_text()
 
 
-def _fake_run(protocol, results, method, successes, base_seed=0, kl=None, tag=None):
-    """An evaluated run of `method` (nav, barn250, equal student steps) with these per-seed
-    successes, over two outer steps; `kl` [seed][step]: the student's approx_kl in its metrics."""
+def _fake_run(protocol, results, method, successes, base_seed=0, kl=None, tag=None, reference="barn250"):
+    """An evaluated run of `method` (nav, equal student steps) with these per-seed successes, over
+    two outer steps; `kl` [seed][step]: the student's approx_kl in its metrics."""
     from gacl_jax.evaluation import report
 
-    folder = protocol.run_folder(results, "nav", "barn250", "student", method, base_seed, tag)
+    folder = protocol.run_folder(results, "nav", reference, "student", method, base_seed, tag)
     folder.mkdir(parents=True)
     record = {"tasks": {"generated": 10}, "reports": {"generated": report({"success": list(successes)}, 10)}}
     (folder / "evaluation.json").write_text(json.dumps(record))
@@ -217,6 +217,24 @@ def test_protocol_pools_a_runs_further_seeds_and_plans_the_missing_ones(tmp_path
     assert "| gacl | 5 | 0.0 M / 0.0 M | 0.800 ± 0.141 " in table and "| +30.0 [" in table
     # per seed, base seed 0's run first; the further run's metrics name each seed's largest KL and its step
     assert "- gacl: 0.600, 0.700, 0.800, 0.900 (KL 6.5 @ 2), 1.000 (KL 0.3 @ 1)" in table
+
+
+def test_ablations_read_against_the_full_method_and_the_main_rows_against_base_rl(tmp_path):
+    protocol = scripts.load("protocol")
+    for method, success in (("base", 0.5), ("gacl", 0.8), ("clutr", 0.75), ("gacl_no_grounding", 0.7), ("gacl_no_task", 0.9)):
+        _fake_run(protocol, tmp_path, method, [success - 0.01, success, success + 0.01], reference="barn50")
+    protocol.main(["--results", str(tmp_path), "tables"])
+    table = (tmp_path / "tables.md").read_text()
+    main, ablations = table.split("## nav, T_real = barn50: Table II: ablations")
+    assert "| vs base, generated |" in main and "| vs gacl, generated |" in ablations
+    def difference(text, method):  # the row's last cell
+        return next(line for line in text.splitlines() if line.startswith(f"| {method} |")).split("|")[-2].strip()
+
+    assert difference(main, "gacl").startswith("+30.0 [")
+    assert "gacl vs clutr, in points [95 % interval]: generated +5.0 [" in main
+    assert difference(ablations, "gacl") == ""  # the reference row has no difference with itself
+    assert difference(ablations, "gacl_no_grounding").startswith("-10.0 [")
+    assert difference(ablations, "gacl_no_task").startswith("+10.0 [")
 
 
 def test_investigation_runs_change_the_setting_in_a_folder_of_their_own(tmp_path):
