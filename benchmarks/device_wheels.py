@@ -8,8 +8,12 @@ Everything that travels to the device (tracked files, the carried wheels and map
 device renders or runs MuJoCo's own tests, so this drops:
 - the wheels of the viewer and GL bindings (mujoco-studio*, pyopengl, glfw): `import mujoco`, mjx,
   brax and distrax need none of them (tests/test_benchmarks.py checks it);
-- MuJoCo MJX's test models and meshes (mujoco/mjx/test_data/, read only by its test utilities);
-- TensorFlow Probability's NumPy substrate (distrax imports the JAX one, which never imports it).
+- MuJoCo's documentation, C headers, test models and tests (mujoco/doc, include, testdata,
+  *_test.py), and MJX's test models and meshes (mujoco/mjx/test_data/, read only by its test
+  utilities);
+- TensorFlow Probability's NumPy substrate and its TensorFlow modules: distrax imports the JAX
+  substrate, which imports tensorflow_probability.python.internal alone (the package's other
+  modules load lazily, on first use; tests/test_benchmarks.py imports the stack with them gone).
 Stripped wheels keep their name and version and get a RECORD without the dropped files, so pip
 installs them as before. Running it again changes nothing.
 """
@@ -17,27 +21,45 @@ installs them as before. Running it again changes nothing.
 from __future__ import annotations
 
 import argparse
+import fnmatch
 import os
 import tempfile
 import zipfile
 from pathlib import Path
 
 DROPPED_WHEELS = ("mujoco_studio", "pyopengl", "PyOpenGL", "glfw")
-STRIPPED_FOLDERS = {
+TFP_TENSORFLOW = ("bijectors", "debugging", "distributions", "experimental", "glm", "layers", "math", "mcmc",
+                  "monte_carlo", "optimizer", "random", "stats", "sts", "util", "vi")  # tfp/python/'s, TF only
+STRIPPED = {  # project: the paths inside its wheel that go ('*' within a segment; a folder ends in '/')
+    "mujoco_core": ("mujoco/doc/", "mujoco/include/", "mujoco/testdata/", "mujoco/*_test.py"),
     "mujoco_mjx": ("mujoco/mjx/test_data/",),
-    "tfp_nightly": ("tensorflow_probability/substrates/numpy/",),
+    "tfp_nightly": ("tensorflow_probability/substrates/numpy/",
+                    *(f"tensorflow_probability/python/{name}/" for name in TFP_TENSORFLOW)),
 }
 
 
-def strip_wheel(wheel: Path, folders: tuple[str, ...]) -> int:
-    """Rewrites `wheel` without the files under `folders` (and their RECORD lines); returns the
-    number of files dropped (0 leaves the wheel untouched)."""
+def dropped(name: str, patterns: tuple[str, ...]) -> bool:
+    """Whether the wheel member `name` matches one of `patterns`, segment by segment: a file
+    pattern matches a member of as many segments, a folder pattern every member below it."""
+    parts = name.split("/")
+    for pattern in patterns:
+        folder = pattern.endswith("/")
+        segments = pattern.rstrip("/").split("/")
+        if (len(parts) > len(segments) if folder else len(parts) == len(segments)) and all(
+                fnmatch.fnmatchcase(part, segment) for part, segment in zip(parts, segments)):
+            return True
+    return False
+
+
+def strip_wheel(wheel: Path, patterns: tuple[str, ...]) -> int:
+    """Rewrites `wheel` without the members that `patterns` match (and their RECORD lines);
+    returns the number of files dropped (0 leaves the wheel untouched)."""
     with zipfile.ZipFile(wheel) as source:
         infos = source.infolist()
-        dropped = [i for i in infos if i.filename.startswith(folders)]
-        if not dropped:
+        dropped_infos = [i for i in infos if dropped(i.filename, patterns)]
+        if not dropped_infos:
             return 0
-        gone = {i.filename for i in dropped}
+        gone = {i.filename for i in dropped_infos}
         fd, temporary = tempfile.mkstemp(dir=wheel.parent, suffix=".whl.part")
         os.close(fd)
         try:
@@ -54,7 +76,7 @@ def strip_wheel(wheel: Path, folders: tuple[str, ...]) -> int:
         finally:
             if os.path.exists(temporary):
                 os.remove(temporary)
-    return len(dropped)
+    return len(gone)
 
 
 def slim(folder: Path) -> None:
@@ -67,11 +89,11 @@ def slim(folder: Path) -> None:
             wheel.unlink()
             print(f"dropped {wheel.name}")
             continue
-        for project, folders in STRIPPED_FOLDERS.items():
+        for project, patterns in STRIPPED.items():
             if wheel.name.startswith(project + "-"):
-                count = strip_wheel(wheel, folders)
+                count = strip_wheel(wheel, patterns)
                 if count:
-                    print(f"stripped {count} files of {', '.join(folders)} from {wheel.name}")
+                    print(f"stripped {count} files from {wheel.name}")
     after = sum(w.stat().st_size for w in folder.glob("*.whl"))
     print(f"{folder}: {before / 2**20:.1f} MiB -> {after / 2**20:.1f} MiB")
 

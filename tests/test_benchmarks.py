@@ -152,14 +152,15 @@ def test_env_throughput_nav_row_has_the_lidar_column(tmp_path):
 
 
 def test_device_stack_imports_without_the_gl_wheels_left_out_of_the_carry():
-    """device_prelude.sh's wheels lack pyopengl, glfw and TFP's NumPy substrate (device_wheels.py):
-    mujoco, mjx, brax's PPO, distrax and both envs must import and build without them (mujoco's
-    renderer imports are optional)."""
+    """device_prelude.sh's wheels lack pyopengl, glfw, and TFP's NumPy substrate and TF modules
+    (device_wheels.py): mujoco, mjx, brax's PPO, distrax and both envs must import and build
+    without them (mujoco's renderer imports are optional)."""
     import subprocess
     import sys
 
     code = ("import sys\nsys.modules['OpenGL'] = sys.modules['glfw'] = None\n"
-            "sys.modules['tensorflow_probability.substrates.numpy'] = None\n"  # stripped too
+            "for gone in ('substrates.numpy', 'python.distributions', 'python.bijectors', 'python.math'):\n"
+            "    sys.modules['tensorflow_probability.' + gone] = None\n"  # stripped too
             "import distrax, mujoco, brax.training.agents.ppo.train\nfrom mujoco import mjx\n"
             "import gacl_jax as gj\nfrom gacl_jax import envs\n"
             "for name in ('nav', 'quadruped'): envs.make(name)\nprint('ok')")
@@ -169,9 +170,9 @@ def test_device_stack_imports_without_the_gl_wheels_left_out_of_the_carry():
 
 
 def test_tracked_tree_leaves_room_for_the_device_wheels():
-    """What travels to the device (tracked files plus the carried wheels and maps: 17.7 MiB once
+    """What travels to the device (tracked files plus the carried wheels and maps: 14.6 MiB once
     benchmarks/device_wheels.py has slimmed them) must stay under its 64 MiB: the committed data and
-    kept policies may use at most 45 MiB."""
+    kept policies may use at most 48 MiB."""
     import subprocess
 
     try:
@@ -179,7 +180,7 @@ def test_tracked_tree_leaves_room_for_the_device_wheels():
     except (OSError, subprocess.CalledProcessError):
         pytest.skip("not a git checkout")
     size = sum((scripts.ROOT / n).stat().st_size for n in names.decode().split("\0") if n and (scripts.ROOT / n).is_file())
-    assert size < 45 * 2**20, f"tracked files take {size / 2**20:.1f} MiB: gzip data or keep fewer policies"
+    assert size < 48 * 2**20, f"tracked files take {size / 2**20:.1f} MiB: gzip data or keep fewer policies"
 
 
 def _wheel(folder, name, files):
@@ -210,23 +211,39 @@ def test_device_wheels_strips_only_what_the_device_never_imports_and_pip_install
     mjx = _wheel(house, "mujoco_mjx-4.2.0", {"mujoco/mjx/__init__.py": "X = 1\n",
                                              "mujoco/mjx/test_data/model.xml": "<mujoco/>",
                                              "mujoco/mjx/test_data/assets/mesh.stl": "solid"})
-    tfp = _wheel(house, "tfp_nightly-0.26.0", {"tensorflow_probability/substrates/jax/__init__.py": "",
-                                               "tensorflow_probability/substrates/numpy/__init__.py": ""})
+    core = _wheel(house, "mujoco_core-4.2.0", {"mujoco/__init__.py": "", "mujoco/doc/index.rst": "",
+                                               "mujoco/include/mujoco/mujoco.h": "", "mujoco/specs_test.py": "",
+                                               "mujoco/plugin/libelasticity.so": "", "mujoco/rendering/a_test.py": ""})
+    tfp = _wheel(house, "tfp_nightly-0.26.0", {
+        "tensorflow_probability/__init__.py": "", "tensorflow_probability/python/__init__.py": "",
+        "tensorflow_probability/python/version.py": "", "tensorflow_probability/python/internal/backend/jax/ops.py": "",
+        "tensorflow_probability/python/distributions/normal.py": "",
+        "tensorflow_probability/python/experimental/util/deferred_module.py": "",
+        "tensorflow_probability/substrates/jax/__init__.py": "",
+        "tensorflow_probability/substrates/jax/distributions/normal.py": "",
+        "tensorflow_probability/substrates/numpy/__init__.py": ""})
     kept = _wheel(house, "brax-0.14.2", {"brax/__init__.py": "", "brax/test_data/keep.xml": "<x/>"})
     for gl in ("glfw-2.9.0", "mujoco_studio-4.2.0", "pyopengl-3.1.9"):
         _wheel(house, gl, {f"{gl.split('-')[0]}/__init__.py": ""})
     untouched = kept.read_bytes()
 
     device_wheels.main([str(house)])
-    assert sorted(p.name.split("-")[0] for p in house.glob("*.whl")) == ["brax", "mujoco_mjx", "tfp_nightly"]
+    assert sorted(p.name.split("-")[0] for p in house.glob("*.whl")) == ["brax", "mujoco_core", "mujoco_mjx", "tfp_nightly"]
     assert kept.read_bytes() == untouched  # a wheel with nothing to strip is left as it was
     with zipfile.ZipFile(mjx) as wheel:
         names = wheel.namelist()
         record = wheel.read("mujoco_mjx-4.2.0.dist-info/RECORD").decode()
     assert "mujoco/mjx/__init__.py" in names and not any("test_data" in n for n in names)
     assert "test_data" not in record and "mujoco/mjx/__init__.py,," in record
-    with zipfile.ZipFile(tfp) as wheel:
-        assert [n for n in wheel.namelist() if "substrates/" in n] == ["tensorflow_probability/substrates/jax/__init__.py"]
+    with zipfile.ZipFile(core) as wheel:  # docs, headers and top-level tests go; plugins and nested names stay
+        assert sorted(n for n in wheel.namelist() if not n.startswith("mujoco_core")) == [
+            "mujoco/__init__.py", "mujoco/plugin/libelasticity.so", "mujoco/rendering/a_test.py"]
+    with zipfile.ZipFile(tfp) as wheel:  # the JAX substrate and the internals it imports stay
+        assert sorted(n for n in wheel.namelist() if not n.startswith("tfp_nightly")) == [
+            "tensorflow_probability/__init__.py", "tensorflow_probability/python/__init__.py",
+            "tensorflow_probability/python/internal/backend/jax/ops.py", "tensorflow_probability/python/version.py",
+            "tensorflow_probability/substrates/jax/__init__.py",
+            "tensorflow_probability/substrates/jax/distributions/normal.py"]
     slimmed = {p: p.read_bytes() for p in house.glob("*.whl")}
     device_wheels.main([str(house)])
     assert {p: p.read_bytes() for p in house.glob("*.whl")} == slimmed  # again: nothing changes
