@@ -35,15 +35,20 @@ it is finished evaluates it on every test set (`evaluation.json`) and keeps the 
 seeds 0-2 in `kept/` (`gacl_jax.experiment.export_policy`: config.json and policy.npz, which
 `gj.load_policy` and experiments/evaluate.py read). A run short of seeds gets more in a run of its
 own, `--base-seed K` (K > 0: keys split from PRNG key K, independent of the first run's), in
-<method>-base-seed-K/ beside it; `plan` counts both and `tables` pools their seeds. `tables` writes `tables.md` (Table I: main methods, Table II: ablations, Table III:
-other curricula; success mean +- std [95 % bootstrap interval] and IQM per test set; student and
-total env steps per row; the difference from Base RL with its interval; each seed's success
-beside its student's largest PPO approx_kl, which shows a collapsed seed) and the same as a figure,
-`tables.png`, from every evaluated run under --results.
+<method>-base-seed-K/ beside it; `plan` counts both and `tables` pools their seeds. `tables`
+writes `tables.md` (Table I: main methods, Table II: ablations, Table III: other curricula;
+success mean +- std [95 % bootstrap interval] and IQM per test set; student and total env steps
+per row; the difference from Base RL (Table II: from GACL) with its interval, and GACL - CLUTR;
+each seed's success beside its student's largest PPO approx_kl, which shows a collapsed seed)
+and the same as a figure, `tables.png`, from every evaluated run under --results.
+INVESTIGATIONS are questions about one run, each a rerun with a few fields changed (`--set`,
+`--tag`): `plan` lists them after the protocol's runs, `tables` sets each one's per-seed success
+beside the seeds it reran.
 """
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import pathlib
 import sys
@@ -84,6 +89,33 @@ KEPT_DIR = "kept"  # the run's kept students (experiment.export_policy), to comm
 
 
 EXTRA_SEEDS = "-base-seed-"  # a run's further seeds: the folder METHOD-base-seed-K beside METHOD
+
+
+@dataclasses.dataclass(frozen=True)
+class Investigation:
+    """A question about one protocol run, answered by rerunning it with some fields changed
+    (`run --set ... --tag`), in a folder of its own: `plan` lists it after the protocol's runs,
+    `tables` sets its per-seed success beside the run's seeds of the same base seed."""
+
+    tag: str
+    env: str
+    reference: str
+    method: str
+    sets: tuple[str, ...]  # FIELD=VALUE each
+    question: str
+    base_seed: int = 0
+    seeds: int | None = None  # None: the protocol's
+
+    def spec(self) -> str:  # benchmarks/protocol_call.sh's run spec
+        return f"{self.env}/{self.reference}/student/{self.method}" + (f"/{self.base_seed}" if self.base_seed else "")
+
+
+INVESTIGATIONS = (
+    Investigation("kl005", "nav", "barn250", "gacl", ("student.target_kl=0.05",),
+                  "does PPO's KL guard keep base seed 1's first seed from collapsing?", base_seed=1, seeds=2),
+    Investigation("eps01", "nav", "barn50", "gacl", ("curriculum.epsilon=0.1",),
+                  "does less grounding win back what grounding costs GACL on 50 maps?"),
+)
 
 
 def run_folder(results: pathlib.Path, env: str, reference: str, budget: str, method: str,
@@ -382,12 +414,37 @@ def tables(args) -> int:
                 lines += ["", f"Per seed: success on {MAIN_TEST[env]}, and in brackets the student's largest PPO approx_kl in",
                           "training and its outer step (a collapsed seed shows as a low success beside a large KL):", ""]
                 lines += per_seed + [""]
+    lines += investigation_lines(results)
     if not found:
         raise SystemExit(f"error: no evaluated run under {results} (run `protocol.py run` first)")
     (results / "tables.md").write_text("\n".join(lines))
     figure(panels, results / "tables.png")
     print("\n".join(lines))
     return 0
+
+
+def investigation_lines(results: pathlib.Path) -> list[str]:
+    """tables.md's section on the evaluated INVESTIGATIONS: each one's per-seed success on every
+    test set beside that of the protocol run's seeds it reran (same base seed, same seeds)."""
+    lines = []
+    for job in INVESTIGATIONS:
+        folder = run_folder(results, job.env, job.reference, "student", job.method, job.base_seed, job.tag)
+        original = run_folder(results, job.env, job.reference, "student", job.method, job.base_seed)
+        if not (folder / "evaluation.json").is_file():
+            continue
+        record = json.loads((folder / "evaluation.json").read_text())
+        before = json.loads((original / "evaluation.json").read_text()) if (original / "evaluation.json").is_file() else None
+        lines += [f"- **{job.tag}** ({', '.join(job.sets)}; {job.env}, {job.reference}, {job.method}, base seed "
+                  f"{job.base_seed}): {job.question}"]
+        for name, r in record["reports"].items():
+            seeds = r["per_seed"]["success"]
+            was = before["reports"][name]["per_seed"]["success"][:len(seeds)] if before and name in before["reports"] else None
+            lines.append(f"  - {name}: " + ", ".join(f"{x:.3f}" for x in seeds)
+                         + (" (the protocol's run: " + ", ".join(f"{x:.3f}" for x in was) + ")" if was else ""))
+    if lines:
+        lines = ["## Investigations (`protocol.py plan` lists them)", "",
+                 "Per-seed success of each, beside the seeds of the protocol's run it reran:", ""] + lines + [""]
+    return lines
 
 
 def per_seed_summary(runs: list, test_set: str) -> str:
@@ -431,6 +488,17 @@ def plan(args) -> int:
                   f"   # device: PROTOCOL_SEEDS={want - have} bash benchmarks/protocol_call.sh {spec}/{more}")
         else:
             print(f"done   {command}")
+    print("investigations (folders of their own, beside the tables' rows):")
+    for job in INVESTIGATIONS:
+        done = (run_folder(results, job.env, job.reference, "student", job.method, job.base_seed, job.tag)
+                / "evaluation.json").is_file()
+        sets = " ".join(f"--set {item}" for item in job.sets)
+        seeds = f" --seeds {job.seeds}" if job.seeds else ""
+        print(f"{'done' if done else 'todo':6} python experiments/protocol.py run --env {job.env} --reference {job.reference} "
+              f"--method {job.method} --time-limit 7{seeds} --base-seed {job.base_seed} {sets} --tag {job.tag}"
+              + ("" if done else f"   # device: PROTOCOL_SET=\"{' '.join(job.sets)}\" PROTOCOL_TAG={job.tag}"
+                 + (f" PROTOCOL_SEEDS={job.seeds}" if job.seeds else "") + f" bash benchmarks/protocol_call.sh {job.spec()}")
+              + f"   ({job.question})")
     return 0
 
 

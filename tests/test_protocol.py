@@ -258,6 +258,42 @@ def test_investigation_runs_change_the_setting_in_a_folder_of_their_own(tmp_path
         protocol.main(run + ["--set", "student.target_kl=0.05", "--tag", "kl005"])
 
 
+def test_each_investigation_changes_the_protocols_setting_of_a_run_it_has():
+    from gacl_jax.config import parse_overrides
+
+    protocol = scripts.load("protocol")
+    assert len({job.tag for job in protocol.INVESTIGATIONS}) == len(protocol.INVESTIGATIONS)
+    for job in protocol.INVESTIGATIONS:
+        assert job.reference in protocol.REFERENCES[job.env] and job.method in protocol.MAIN + protocol.ABLATIONS
+        overrides = parse_overrides(list(job.sets))
+        changed = protocol.config(job.env, job.method, "student", overrides=overrides).to_dict()
+        plain = protocol.config(job.env, job.method, "student").to_dict()
+        for dotted, value in overrides.items():
+            section, field = dotted.split(".")
+            assert str(changed[section][field]) == value and changed[section][field] != plain[section][field], dotted
+
+
+def test_investigations_are_planned_and_tabulated_beside_the_run_they_rerun(tmp_path, capsys):
+    protocol = scripts.load("protocol")
+    job = next(j for j in protocol.INVESTIGATIONS if j.tag == "kl005")
+    _fake_run(protocol, tmp_path, "base", [0.5] * 5)
+    _fake_run(protocol, tmp_path, "gacl", [0.95, 0.35], base_seed=1)
+    protocol.main(["--results", str(tmp_path), "plan"])
+    plan = capsys.readouterr().out
+    assert ("todo   python experiments/protocol.py run --env nav --reference barn250 --method gacl --time-limit 7 "
+            "--seeds 2 --base-seed 1 --set student.target_kl=0.05 --tag kl005   # device: "
+            'PROTOCOL_SET="student.target_kl=0.05" PROTOCOL_TAG=kl005 PROTOCOL_SEEDS=2 '
+            "bash benchmarks/protocol_call.sh nav/barn250/student/gacl/1   (" + job.question + ")") in plan
+    _fake_run(protocol, tmp_path, "gacl", [0.94, 0.93], base_seed=1, tag="kl005")
+    protocol.main(["--results", str(tmp_path), "plan"])
+    assert "done   python experiments/protocol.py run --env nav --reference barn250 --method gacl --time-limit 7 " \
+           "--seeds 2 --base-seed 1 --set student.target_kl=0.05 --tag kl005   (" in capsys.readouterr().out
+    protocol.main(["--results", str(tmp_path), "tables"])
+    table = (tmp_path / "tables.md").read_text()
+    assert "## Investigations" in table
+    assert "  - generated: 0.940, 0.930 (the protocol's run: 0.950, 0.350)" in table
+
+
 def test_a_script_piped_into_a_reader_that_stops_early_ends_quietly(tmp_path):
     """`protocol.py plan | true`: the reader is gone before the script's first line (it imports
     for seconds first), and the script ends without a BrokenPipeError traceback."""
