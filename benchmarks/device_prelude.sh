@@ -1,7 +1,7 @@
 # Sourced at the start of every device-machine command (repo root, wheels carried in .whl):
 # installs the wheels the GPU image lacks, points the JAX and VAE caches at git-ignored folders
 # that survive between calls on a warm machine, and prints the card and versions. Make .whl with
-#   bash ../shared/tools/gpu-wheelhouse.sh .whl && python3 benchmarks/device_wheels.py .whl
+#   bash ../shared/tools/gpu-wheelhouse.sh .whl && python benchmarks/device_wheels.py .whl   (the package installed)
 # the second step leaves out what nothing on the device imports (the GL and viewer wheels, MuJoCo's
 # docs, headers and tests, MJX's test models, TFP's NumPy substrate and TF modules: 26 -> 15 MiB),
 # so that the carried tree (wheels plus the data and kept policies under benchmarks/data) stays

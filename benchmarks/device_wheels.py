@@ -1,6 +1,6 @@
 """Slims the wheelhouse of ../shared/tools/gpu-wheelhouse.sh to what device calls import.
 
-Usage (repo root; .whl is git-ignored and carried by every device call):
+Usage (repo root, the package installed; .whl is git-ignored and carried by every device call):
     bash ../shared/tools/gpu-wheelhouse.sh .whl && python benchmarks/device_wheels.py .whl
 
 Everything that travels to the device (tracked files, the carried wheels and maps) must fit its
@@ -23,9 +23,12 @@ from __future__ import annotations
 import argparse
 import fnmatch
 import os
+import sys
 import tempfile
 import zipfile
 from pathlib import Path
+
+from gacl_jax import cli
 
 DROPPED_WHEELS = ("mujoco_studio", "pyopengl", "PyOpenGL", "glfw")
 TFP_TENSORFLOW = ("bijectors", "debugging", "distributions", "experimental", "glm", "layers", "math", "mcmc",
@@ -98,11 +101,13 @@ def slim(folder: Path) -> None:
     print(f"{folder}: {before / 2**20:.1f} MiB -> {after / 2**20:.1f} MiB")
 
 
-def main(argv: list[str] | None = None) -> None:
+@cli.entry_point
+def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("folder", nargs="?", default=".whl", type=Path, help="the wheelhouse (default .whl)")
     slim(parser.parse_args(argv).folder)
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())
