@@ -14,7 +14,7 @@
 # PROTOCOL_SMOKE=1 runs the tiny preset (a check of the call on a CPU, no result).
 # What comes back in $OUT, per run: <env>_<reference>_<budget>_<method>.log and .tar.gz; unpack
 # the archive in the repo root (tar xzf NAME.tar.gz): a finished run's config.json, metrics.csv.gz,
-# evaluation.json and log go to benchmarks/data/protocol/<run>/ and, at equal student steps, its kept
+# evaluation.json and log go to benchmarks/data/protocol/<run>/ and, for Tables I-II (protocol.py keeps_students), its kept
 # students to benchmarks/data/policies/<env>-<reference>-<budget>-<method>/; an unfinished run comes back
 # whole under runs/protocol/<run>/ (its checkpoint), to carry into the next call, which resumes it;
 # one whose checkpoint is over 15 MiB (the quadruped's with an antagonist) comes back without it,
@@ -39,7 +39,7 @@ for run in "$@"; do
     cp $folder/config.json $folder/evaluation.json $data/ && gzip -9nc $folder/metrics.csv > $data/metrics.csv.gz
     cp $folder/calls.log $data/train.log
     kept=()
-    if [ -d $folder/kept ] && [ $budget = student ]; then  # a method's students: its primary row's (the carry's room)
+    if [ -d $folder/kept ]; then  # protocol.py keeps_students: Tables I and II at equal student steps
       policies=benchmarks/data/policies/$env-$reference-$budget-$method
       mkdir -p $policies && cp $folder/kept/config.json $folder/kept/policy.npz $policies/ && kept=($policies)
     fi

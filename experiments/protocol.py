@@ -33,7 +33,7 @@ otherwise (the `paper` preset).
 `run` trains (or resumes) one run under --results/<env>/<reference>/<budget>/<method>/, and once
 it is finished evaluates it on every test set (`evaluation.json`) and keeps the students of
 seeds 0-2 in `kept/` (`gacl_jax.experiment.export_policy`: config.json and policy.npz, which
-`gj.load_policy` and experiments/evaluate.py read). A run short of seeds gets more in a run of its
+`gj.load_policy` and experiments/evaluate.py read; Tables I and II's rows, `keeps_students`). A run short of seeds gets more in a run of its
 own, `--base-seed K` (K > 0: keys split from PRNG key K, independent of the first run's), in
 <method>-base-seed-K/ beside it; `plan` counts both and `tables` pools their seeds. `tables`
 writes `tables.md` (Table I: main methods, Table II: ablations, Table III: other curricula;
@@ -86,6 +86,15 @@ LEVELS = (0.0, 0.5, 0.75, 1.0)
 MAIN_TEST = {"nav": "generated", "quadruped": "level 1"}  # the test set whose per-seed scores tables lists
 POLICY_SEEDS = (0, 1, 2)
 KEPT_DIR = "kept"  # the run's kept students (experiment.export_policy), to commit under benchmarks/data/policies
+
+
+def keeps_students(budget: str, method: str, base_seed: int = 0, tag: str | None = None) -> bool:
+    """Whether a finished run keeps its students of seeds 0-2 (POLICY_SEEDS) for committing: the
+    rows of Tables I and II at equal student env steps (a method's students are its primary
+    row's), from base seed 0's run, not an investigation's. Table III's further curricula keep
+    none: with the wheels, the committed tree must fit the device's 64 MiB carry, and each nav
+    row's students take 2.7 MiB."""
+    return budget == "student" and method not in OTHERS and base_seed == 0 and tag is None
 
 
 EXTRA_SEEDS = "-base-seed-"  # a run's further seeds: the folder METHOD-base-seed-K beside METHOD
@@ -286,7 +295,7 @@ def run(args) -> int:
               f"+- {report['std']['success']:.3f}", flush=True)
     (folder / "evaluation.json").write_text(json.dumps(record, indent=2))
     print(f"evaluation in {folder / 'evaluation.json'}")
-    if args.base_seed == 0 and args.tag is None:  # the kept students are those of base seed 0's seeds 0-2
+    if keeps_students(args.budget, args.method, args.base_seed, args.tag):
         kept = experiment.export_policy(folder, folder / KEPT_DIR, seeds=[s for s in POLICY_SEEDS if s < seeds])
         print(f"students of seeds {list(POLICY_SEEDS)[:seeds]} kept in {kept}")
     return 0
@@ -464,17 +473,23 @@ def per_seed_summary(runs: list, test_set: str) -> str:
     return ", ".join(parts)
 
 
-def plan(args) -> int:
-    """Every run of the protocol, in the order to take them (most informative first)."""
-    order = [("nav", "barn250", b, m) for b in ("student",) for m in ("gacl", "base", "clutr", "manual")]
+def planned_runs() -> list[tuple[str, str, str, str]]:
+    """Every run of the protocol, (env, reference, budget, method), in the order to take them
+    (most informative first)."""
+    order = [("nav", "barn250", "student", m) for m in ("gacl", "base", "clutr", "manual")]
     order += [("nav", "barn250", "total", m) for m in ("base", "manual")]
     order += [("nav", "barn50", "student", m) for m in ("gacl", "base", "clutr", "manual")]
     order += [("quadruped", "generated250", "student", m) for m in QUADRUPED_METHODS]
     order += [("nav", ABLATION_REFERENCE, "student", m) for m in ABLATIONS[1:]]
     order += [("nav", "barn250", "student", m) for m in OTHERS]
     order += [("nav", "barn250", "total", m) for m in ("plr", "accel")]
+    return order
+
+
+def plan(args) -> int:
+    """Every run of the protocol (`planned_runs`), done or to do, each with its device call."""
     results = pathlib.Path(args.results)
-    for env, reference, budget, method in order:
+    for env, reference, budget, method in planned_runs():
         runs = evaluated_runs(results, env, reference, budget, method)
         have, want = seed_count([r for _, r in runs]), SIZES[env]["seeds"]
         command = (f"python experiments/protocol.py run --env {env} --reference {reference} --budget {budget} "

@@ -183,6 +183,38 @@ def test_tracked_tree_leaves_room_for_the_device_wheels():
     assert size < 48 * 2**20, f"tracked files take {size / 2**20:.1f} MiB: gzip data or keep fewer policies"
 
 
+def test_every_rows_kept_students_to_come_still_fit_the_tracked_tree_limit():
+    """protocol.keeps_students: the committed tree, plus the kept students of every planned row
+    still to run (each the size of a committed folder of its env), stays under the limit above."""
+    import subprocess
+
+    protocol = scripts.load("protocol")
+    try:
+        names = subprocess.run(["git", "ls-files", "-z"], cwd=scripts.ROOT, capture_output=True, check=True).stdout
+    except (OSError, subprocess.CalledProcessError):
+        pytest.skip("not a git checkout")
+    size = sum((scripts.ROOT / n).stat().st_size for n in names.decode().split("\0") if n and (scripts.ROOT / n).is_file())
+    policies = scripts.ROOT / "benchmarks" / "data" / "policies"
+    per_env = {env: max(sum(f.stat().st_size for f in folder.iterdir()) for folder in policies.glob(f"{env}-*"))
+               for env in ("nav", "quadruped")}
+    to_come = [(env, method) for env, reference, budget, method in protocol.planned_runs()
+               if protocol.keeps_students(budget, method) and not (policies / f"{env}-{reference}-{budget}-{method}").is_dir()]
+    assert ("quadruped", "gacl") in to_come or (policies / "quadruped-generated250-student-gacl").is_dir()
+    assert not any(method in protocol.OTHERS for _, method in to_come)
+    total = size + sum(per_env[env] for env, _ in to_come)
+    assert total < 48 * 2**20, f"with the students of {to_come} the tree would take {total / 2**20:.1f} MiB"
+
+
+def test_kept_students_are_tables_i_and_ii_rows_at_equal_student_steps():
+    protocol = scripts.load("protocol")
+    for method in protocol.MAIN + protocol.ABLATIONS:
+        assert protocol.keeps_students("student", method)
+        assert not protocol.keeps_students("total", method)
+        assert not protocol.keeps_students("student", method, base_seed=1)
+        assert not protocol.keeps_students("student", method, tag="kl005")
+    assert not any(protocol.keeps_students("student", method) for method in protocol.OTHERS)
+
+
 def _wheel(folder, name, files):
     """A minimal wheel `name` (dist-version) holding `files` {path: text}, with METADATA, WHEEL and a
     RECORD listing every file, as pip builds them."""
