@@ -1,6 +1,7 @@
 """What the teacher of a run learned: its policy, its critic and the tasks it wrote, over training.
 
     python experiments/teacher_curves.py runs/nav-gacl-1 [--out teacher.png] [--json teacher.json]
+    python experiments/teacher_curves.py RUN RUN ... --out compare.png   # several runs side by side
 
 Reads the run folder's metrics.csv or metrics.csv.gz (one row per outer step and seed) and draws four panels
 against outer steps, one line per seed: the teacher policy's entropy and the norm of its mean
@@ -10,6 +11,10 @@ grounded reference tasks (`difficulty_teacher`, `difficulty_grounded`), and the 
 normalised return. Prints each quantity's mean over the first and the last quarter of the run,
 and the correlation over outer steps between the teacher tasks' difficulty and the student's
 return (does the teacher write harder tasks as the student improves?).
+
+With several runs (e.g. a method and its ablations on one T_real) it prints the summary as one
+column per run and draws, instead, one line per run (its seeds' mean and +-1 std): the teacher's
+task difficulty, the student's normalised return, the regret, and the teacher's entropy.
 """
 from __future__ import annotations
 
@@ -78,16 +83,29 @@ def figure(m: dict, path: pathlib.Path, title: str) -> None:
     plt.close(fig)
 
 
-@cli.entry_point
-def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("run", help="a run folder of a method with a teacher (gacl and its ablations, clutr)")
-    p.add_argument("--out", default=None, help="figure path (default: RUN/teacher.png)")
-    p.add_argument("--json", default=None, help="also write the summary here")
-    args = p.parse_args(argv)
+COMPARED = (("difficulty_teacher", "difficulty of the teacher's tasks"), ("student_return_norm", "student's normalised return"),
+            ("regret", "regret"), ("teacher/policy_entropy", "teacher policy entropy (nats)"))
+
+
+def compare_figure(runs: dict, path: pathlib.Path) -> None:
+    """One panel per COMPARED quantity, one line per run ({label: per_seed metrics})."""
+    from gacl_jax import viz
+
+    plt = viz.plt
+    fig, axes = plt.subplots(1, len(COMPARED), figsize=(4.8 * len(COMPARED), 4))
+    window = max(1, max(m["step"].shape[1] for m in runs.values()) // 20)
+    for ax, (name, label) in zip(axes, COMPARED):
+        viz.curve_panel(ax, {run: (m["step"][0], m[name]) for run, m in runs.items()}, label, window)
+        ax.set_xlabel("outer step")
+    axes[0].legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def _load(run: pathlib.Path) -> dict:
     from gacl_jax.experiment import find_metrics, read_metrics
 
-    run = pathlib.Path(args.run)
     try:
         m = per_seed(read_metrics(find_metrics(run)))
     except FileNotFoundError as e:
@@ -96,11 +114,39 @@ def main(argv=None) -> int:
     if missing:
         raise SystemExit(f"error: {run} has no {', '.join(missing)} in its metrics: not a run of a method with a "
                          "teacher (or one from before these metrics existed)")
-    summary = summarise(m)
-    for k, v in summary.items():
-        print(f"{k:>52}  {v:.4g}" if isinstance(v, float) else f"{k:>52}  {v}")
-    out = pathlib.Path(args.out) if args.out else run / "teacher.png"
-    figure(m, out, str(run))
+    return m
+
+
+@cli.entry_point
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("runs", nargs="+", metavar="run",
+                   help="run folders of methods with a teacher (gacl and its ablations, clutr); several: compared")
+    p.add_argument("--out", default=None, help="figure path (default for one run: RUN/teacher.png)")
+    p.add_argument("--json", default=None, help="also write the summary here")
+    args = p.parse_args(argv)
+    runs = [pathlib.Path(r) for r in args.runs]
+    if len(runs) > 1 and args.out is None:
+        raise SystemExit("error: --out: several runs are compared in one figure; say where it goes")
+    labels = [r.name for r in runs]
+    if len(set(labels)) < len(labels):
+        labels = [str(r) for r in runs]  # runs of one method in other folders: their paths tell them apart
+    metrics = {label: _load(run) for label, run in zip(labels, runs)}
+    summaries = {label: summarise(m) for label, m in metrics.items()}
+    if len(runs) == 1:
+        (summary,) = summaries.values()
+        for k, v in summary.items():
+            print(f"{k:>52}  {v:.4g}" if isinstance(v, float) else f"{k:>52}  {v}")
+        out = pathlib.Path(args.out) if args.out else runs[0] / "teacher.png"
+        figure(metrics[labels[0]], out, str(runs[0]))
+    else:
+        width = max(10, *map(len, labels))
+        print(" " * 52 + "".join(f"  {label:>{width}}" for label in labels))
+        for k in summaries[labels[0]]:
+            print(f"{k:>52}" + "".join(f"  {summaries[label][k]:>{width}.4g}" for label in labels))
+        out = pathlib.Path(args.out)
+        compare_figure(metrics, out)
+        summary = summaries
     print(f"wrote {out}")
     if args.json:
         pathlib.Path(args.json).write_text(json.dumps(summary, indent=2))

@@ -439,6 +439,26 @@ def test_teacher_curves_reads_a_committed_protocol_run(tmp_path, capsys):
         scripts.load("teacher_curves").main([str(tmp_path)])
 
 
+def test_teacher_curves_compares_the_committed_barn50_teacher_runs(tmp_path, capsys):
+    """Several runs: one summary column and one line per run. What RESULTS.md says of barn50's
+    teachers: CLUTR's (a VAE of random levels) writes harder tasks than GACL's from the start, and
+    GACL without grounding ends with harder tasks than GACL."""
+    folder = scripts.ROOT / "benchmarks" / "data" / "protocol" / "nav" / "barn50" / "student"
+    runs = [str(folder / m) for m in ("gacl", "clutr", "gacl_no_grounding")]
+    teacher_curves = scripts.load("teacher_curves")
+    with pytest.raises(SystemExit, match="--out: several runs"):
+        teacher_curves.main(runs)
+    out = tmp_path / "compare.png"
+    assert teacher_curves.main(runs + ["--out", str(out), "--json", str(tmp_path / "t.json")]) == 0
+    s = json.loads((tmp_path / "t.json").read_text())
+    assert set(s) == {"gacl", "clutr", "gacl_no_grounding"}
+    assert s["clutr"]["difficulty_teacher@first"] > 2 * s["gacl"]["difficulty_teacher@first"]
+    assert s["gacl_no_grounding"]["difficulty_teacher@last"] > s["gacl"]["difficulty_teacher@last"]
+    printed = capsys.readouterr().out
+    assert " ".join(printed.split()).startswith("gacl clutr gacl_no_grounding teacher/policy_entropy@first") \
+        and out.stat().st_size > 10_000
+
+
 def test_a_config_saved_before_a_field_was_added_loads_with_the_value_it_ran_with(base_run, tmp_path):
     """nav.lidar_scan and the agents' target_kl came after the first runs were saved: an older
     config.json (without them) loads with what those runs used; any other missing field is
