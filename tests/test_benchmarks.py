@@ -169,31 +169,31 @@ def test_device_stack_imports_without_the_gl_wheels_left_out_of_the_carry():
     assert done.returncode == 0 and done.stdout.strip().endswith("ok"), done.stderr[-2000:]
 
 
-def test_tracked_tree_leaves_room_for_the_device_wheels():
-    """What travels to the device (tracked files plus the carried wheels and maps: 14.6 MiB once
-    benchmarks/device_wheels.py has slimmed them) must stay under its 64 MiB: the committed data and
-    kept policies may use at most 48 MiB."""
+def _tracked_size() -> int:
+    """Bytes of the checkout's tracked files (what the device copies besides the carried paths);
+    skips the test outside a git checkout."""
     import subprocess
 
     try:
         names = subprocess.run(["git", "ls-files", "-z"], cwd=scripts.ROOT, capture_output=True, check=True).stdout
     except (OSError, subprocess.CalledProcessError):
         pytest.skip("not a git checkout")
-    size = sum((scripts.ROOT / n).stat().st_size for n in names.decode().split("\0") if n and (scripts.ROOT / n).is_file())
+    return sum((scripts.ROOT / n).stat().st_size for n in names.decode().split("\0") if n and (scripts.ROOT / n).is_file())
+
+
+def test_tracked_tree_leaves_room_for_the_device_wheels():
+    """What travels to the device (tracked files plus the carried wheels and maps: 14.6 MiB once
+    benchmarks/device_wheels.py has slimmed them) must stay under its 64 MiB: the committed data and
+    kept policies may use at most 48 MiB."""
+    size = _tracked_size()
     assert size < 48 * 2**20, f"tracked files take {size / 2**20:.1f} MiB: gzip data or keep fewer policies"
 
 
 def test_every_rows_kept_students_to_come_still_fit_the_tracked_tree_limit():
     """protocol.keeps_students: the committed tree, plus the kept students of every planned row
     still to run (each the size of a committed folder of its env), stays under the limit above."""
-    import subprocess
-
     protocol = scripts.load("protocol")
-    try:
-        names = subprocess.run(["git", "ls-files", "-z"], cwd=scripts.ROOT, capture_output=True, check=True).stdout
-    except (OSError, subprocess.CalledProcessError):
-        pytest.skip("not a git checkout")
-    size = sum((scripts.ROOT / n).stat().st_size for n in names.decode().split("\0") if n and (scripts.ROOT / n).is_file())
+    size = _tracked_size()
     policies = scripts.ROOT / "benchmarks" / "data" / "policies"
     per_env = {env: max(sum(f.stat().st_size for f in folder.iterdir()) for folder in policies.glob(f"{env}-*"))
                for env in ("nav", "quadruped")}
