@@ -258,6 +258,24 @@ def test_investigation_runs_change_the_setting_in_a_folder_of_their_own(tmp_path
         protocol.main(run + ["--set", "student.target_kl=0.05", "--tag", "kl005"])
 
 
+def test_limited_maps_writes_the_reference_set_the_barn50_runs_trained_on(tmp_path, barn_npz, capsys):
+    """The file evaluates barn50's students on their own training maps: its tasks hash to the
+    reference_sha256 that the committed barn50 runs recorded."""
+    from gacl_jax.experiment import tasks_sha256
+    from gacl_jax.tasks.reference import load_reference
+
+    protocol = scripts.load("protocol")
+    out = tmp_path / "barn50.npz"
+    protocol.main(["limited-maps", str(out), "--maps", str(barn_npz)])
+    assert "wrote barn50's 50 maps" in capsys.readouterr().out
+    with np.load(out) as f, np.load(barn_npz) as real:
+        assert len(f["grids"]) == 50 and set(f["world_ids"]) <= set(real["world_ids"])
+    committed = scripts.ROOT / "benchmarks" / "data" / "protocol" / "nav" / "barn50" / "student" / "base" / "config.json"
+    assert tasks_sha256(load_reference(out)) == json.loads(committed.read_text())["reference_sha256"]
+    with pytest.raises(SystemExit, match="real BARN maps are not at"):
+        protocol.main(["limited-maps", str(out), "--maps", str(tmp_path / "missing.npz")])
+
+
 def test_each_investigation_changes_the_protocols_setting_of_a_run_it_has():
     from gacl_jax.config import parse_overrides
 
