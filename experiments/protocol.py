@@ -34,14 +34,15 @@ otherwise (the `paper` preset).
 `run` trains (or resumes) one run under --results/<env>/<reference>/<budget>/<method>/, and once
 it is finished evaluates it on every test set (`evaluation.json`) and keeps the students of
 seeds 0-2 in `kept/` (`gacl_jax.experiment.export_policy`: config.json and policy.npz, which
-`gj.load_policy` and experiments/evaluate.py read; Tables I and II's rows, `keeps_students`). A run short of seeds gets more in a run of its
-own, `--base-seed K` (K > 0: keys split from PRNG key K, independent of the first run's), in
-<method>-base-seed-K/ beside it; `plan` counts both and `tables` pools their seeds. `tables`
-writes `tables.md` (Table I: main methods, Table II: ablations, Table III: other curricula;
-success mean +- std [95 % bootstrap interval] and IQM per test set; student and total env steps
-per row; the difference from Base RL (Table II: from GACL) with its interval, and GACL - CLUTR;
-each seed's success beside its student's largest PPO approx_kl, which shows a collapsed seed)
-and the same as a figure, `tables.png`, from every evaluated run under --results.
+`gj.load_policy` and experiments/evaluate.py read; the rows of Tables I and II, `keeps_students`).
+A run short of seeds gets more in a run of its own, `--base-seed K` (K > 0: keys split from PRNG
+key K, independent of the first run's), in <method>-base-seed-K/ beside it; `plan` counts both
+and `tables` pools their seeds. `tables` writes `tables.md` (Table I: main methods, Table II:
+ablations, Table III: other curricula; success mean +- std [95 % bootstrap interval] and IQM per
+test set; student and total env steps per row; the difference from Base RL (Table II: from
+GACL) with its interval, and GACL - CLUTR; each seed's success beside its student's largest PPO
+approx_kl, which shows a collapsed seed) and the same as a figure, `tables.png`, from every
+evaluated run under --results.
 INVESTIGATIONS are questions about one run, each a rerun with a few fields changed (`--set`,
 `--tag`): `plan` lists them after the protocol's runs, `tables` sets each one's per-seed success
 beside the seeds it reran.
@@ -93,8 +94,8 @@ def keeps_students(budget: str, method: str, base_seed: int = 0, tag: str | None
     """Whether a finished run keeps its students of seeds 0-2 (POLICY_SEEDS) for committing: the
     rows of Tables I and II at equal student env steps (a method's students are its primary
     row's), from base seed 0's run, not an investigation's. Table III's further curricula keep
-    none: with the wheels, the committed tree must fit the device's 64 MiB carry, and each nav
-    row's students take 2.7 MiB."""
+    none: with the wheels, the committed tree must fit the device's 64 MiB carry, and each row's
+    students take megabytes (tests/test_benchmarks.py checks the room for the rows to come)."""
     return budget == "student" and method not in OTHERS and base_seed == 0 and tag is None
 
 

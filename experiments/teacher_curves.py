@@ -83,8 +83,9 @@ def figure(m: dict, path: pathlib.Path, title: str) -> None:
     plt.close(fig)
 
 
-COMPARED = (("difficulty_teacher", "difficulty of the teacher's tasks"), ("student_return_norm", "student's normalised return"),
-            ("regret", "regret"), ("teacher/policy_entropy", "teacher policy entropy (nats)"))
+COMPARED = (("difficulty_teacher", "difficulty of the teacher's tasks"),
+            ("student_return_norm", "student's normalised return"), ("regret", "regret"),
+            ("teacher/policy_entropy", "teacher policy entropy (nats)"))
 
 
 def compare_figure(runs: dict, path: pathlib.Path) -> None:
