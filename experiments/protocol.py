@@ -126,6 +126,8 @@ INVESTIGATIONS = (
                   "does PPO's KL guard keep base seed 1's first seed from collapsing?", base_seed=1, seeds=2),
     Investigation("eps01", "nav", "barn50", "gacl", ("curriculum.epsilon=0.1",),
                   "does less grounding win back what grounding costs GACL on 50 maps?"),
+    Investigation("eps0", "nav", "barn250", "gacl", ("curriculum.epsilon=0.0",),
+                  "with all 250 maps to ground in, does grounding still cost GACL?"),
 )
 
 
