@@ -354,10 +354,12 @@ def test_target_kl_stops_an_update_at_the_first_minibatch_past_its_bound(rolled)
     tight, tight_metrics = run(dataclasses.replace(ROLL_CFG, target_kl=1e-12))
     steps = ROLL_CFG.update_epochs * ROLL_CFG.num_minibatches
     np.testing.assert_allclose(float(tight_metrics["kl_stopped"]), (steps - 1) / steps)
-    # Adam counts the steps it took: one (the first minibatch's), against every step without the bound
-    counts = [int(x) for x in jax.tree.leaves(tight.opt_state) if jnp.ndim(x) == 0 and jnp.issubdtype(x.dtype, jnp.integer)]
-    assert counts and all(c == 1 for c in counts), counts
-    assert all(int(x) == steps for x in jax.tree.leaves(off.opt_state) if jnp.ndim(x) == 0 and jnp.issubdtype(x.dtype, jnp.integer))
+    def step_counts(opt_state):  # Adam's counts of the steps it took
+        return [int(x) for x in jax.tree.leaves(opt_state) if jnp.ndim(x) == 0 and jnp.issubdtype(x.dtype, jnp.integer)]
+
+    # one step (the first minibatch's), against every step without the bound
+    assert step_counts(tight.opt_state) and all(c == 1 for c in step_counts(tight.opt_state)), step_counts(tight.opt_state)
+    assert all(c == steps for c in step_counts(off.opt_state))
     assert not all(np.array_equal(a, b) for a, b in zip(jax.tree.leaves(tight.params), jax.tree.leaves(agent.params)))
     with pytest.raises(ConfigError, match="target_kl"):
         dataclasses.replace(ROLL_CFG, target_kl=0.0)
