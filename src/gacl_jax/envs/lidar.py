@@ -186,9 +186,8 @@ def clearance(scene: Scene, p0: jax.Array, p1: jax.Array, radius: float) -> jax.
     from the other segment; they cross when each one's endpoints lie strictly on both sides of
     the other's line, farther than STRADDLE_TOLERANCE (touching is an endpoint at distance 0).
     Everything per row is products, compares and clamps on squared distances, with one square
-    root at the end: the divisions
-    (by the rows' squared lengths) depend on the scene alone, which the nav env's substep loop
-    keeps fixed, so XLA computes them once per env step, not per substep.
+    root at the end: the divisions (by the rows' squared lengths) depend on the scene alone, so
+    a vmap over several capsules (the nav env's substep poses) computes them once.
     """
     # x and y apart, [N] each (arrays of trailing size 2 vectorise poorly)
     ends = scene.endpoints()

@@ -300,13 +300,16 @@ class NavEnv:
             yaw = data.qpos[2]
             data = data.replace(ctrl=jnp.stack([v_cmd * jnp.cos(yaw), v_cmd * jnp.sin(yaw), omega]))
             data = _advance(model, data)
-            if cfg.collision == "mjx":
-                return data, jnp.min(_contact(data).dist)
-            return data, self.chassis_clearance(high, state.info["scene"], data.qpos)
+            return data, jnp.min(_contact(data).dist) if cfg.collision == "mjx" else data.qpos
 
-        data, min_dist = jax.lax.scan(substep, state.data, None, length=cfg.substeps)
+        data, per_substep = jax.lax.scan(substep, state.data, None, length=cfg.substeps)
+        if cfg.collision == "scene":  # every substep's end pose against the scene, after the loop:
+            # the physics never reads the test, and one pass over the scene for all poses reads
+            # it once per env step instead of once per substep
+            per_substep = jax.vmap(self.chassis_clearance, in_axes=(None, None, 0))(
+                high, state.info["scene"], per_substep)
         pose = data.qpos
-        collision = jnp.min(min_dist) < 0
+        collision = jnp.min(per_substep) < 0
         before = jnp.linalg.norm(task.goal - start_pose[:2])
         after = jnp.linalg.norm(task.goal - pose[:2])
         success = (after < cfg.goal_radius) & ~collision
