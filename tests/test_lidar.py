@@ -396,3 +396,16 @@ def test_clearance_is_the_exact_segment_distance(rows, axis, padding):
     got = float(jax.jit(lidar.clearance, static_argnums=3)(scene, jnp.asarray(p0, jnp.float32),
                                                           jnp.asarray(p1, jnp.float32), 0.1)) + 0.1
     np.testing.assert_allclose(got, expected, atol=2e-6)
+
+
+@settings(max_examples=50, deadline=None)
+@given(values=st.lists(st.floats(0.0, None, width=32, allow_nan=False), min_size=2, max_size=40))
+def test_the_scans_integer_min_orders_distances_as_floats(values):
+    """`scan` takes its scatter-min over int32 bit patterns: non-negative float32 distances
+    (+inf and -0.0 included) keep their order, and the bits of the min are the min."""
+    distances = jnp.asarray(values + [-0.0, float("inf")], jnp.float32)
+    bits = lidar._ordered_bits(distances)
+    order = np.asarray(distances)[:, None] < np.asarray(distances)[None, :]
+    np.testing.assert_array_equal(np.asarray(bits)[:, None] < np.asarray(bits)[None, :], order)
+    smallest = jax.lax.bitcast_convert_type(jnp.min(bits), jnp.float32)
+    assert float(smallest) == float(jnp.min(distances)) and not np.signbit(np.asarray(smallest))

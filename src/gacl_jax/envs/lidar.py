@@ -405,10 +405,20 @@ def scan(scene: Scene, pose: jax.Array, max_range: float = DEFAULT_RANGE) -> jax
         window = jax.vmap(lambda k: jax.lax.dynamic_slice_in_dim(beams, k, SPAN))(beam)  # [R, SPAN, 5]
         valid = jnp.arange(SPAN) < left[:, None]
         distance = _hit_distances(window, origin, kind, offset, lo, hi, valid)  # [R, SPAN]
-        return best.at[beam[:, None] + jnp.arange(SPAN)].min(distance)
+        return best.at[beam[:, None] + jnp.arange(SPAN)].min(_ordered_bits(distance))
 
-    best = test_rows(jnp.full(NUM_BEAMS + SPAN, jnp.inf, jnp.float32), 0, HEAD_ROWS)
+    best = test_rows(jnp.full(NUM_BEAMS + SPAN, _ordered_bits(jnp.float32(jnp.inf))), 0, HEAD_ROWS)
     _, best = jax.lax.while_loop(lambda carry: carry[0] < total,
                                  lambda carry: (carry[0] + ROW_CHUNK, test_rows(carry[1], carry[0], ROW_CHUNK)),
                                  (jnp.int32(HEAD_ROWS), best))
-    return jnp.minimum(best[:NUM_BEAMS], jnp.float32(max_range)).astype(jnp.float32)
+    ranges = jax.lax.bitcast_convert_type(best[:NUM_BEAMS], jnp.float32)
+    return jnp.minimum(ranges, jnp.float32(max_range)).astype(jnp.float32)
+
+
+def _ordered_bits(distance: jax.Array) -> jax.Array:
+    """int32 bit patterns of non-negative float32 distances (+inf included), in the same order:
+    the scan's scatter-min runs on these. On a GPU XLA emits a scatter with repeated indices as
+    atomics, and its emitter has a native atomic min for integers but a compare-and-swap loop
+    for floats (MaybeEmitDirectAtomicOperation in its GPU IR emitter). -0.0 (a hit at
+    distance 0) becomes +0.0, whose pattern is 0."""
+    return jnp.maximum(jax.lax.bitcast_convert_type(jnp.asarray(distance, jnp.float32), jnp.int32), 0)
