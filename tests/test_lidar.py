@@ -325,10 +325,11 @@ def test_beam_spans_hold_every_hit_of_the_brute_force(world, which, seed):
         assert not outside.any(), f"pose {pose}: (beam, segment) {np.argwhere(outside)[:5].tolist()}"
 
 
-def test_scan_runs_further_row_chunks_when_a_pose_needs_them(nav_env, batched_scans):
-    """A checkerboard field (3307 segments, all in the budget) needs more rows than the fixed
-    head of HEAD_ROWS: the while loop takes the rest, and the ranges still equal
-    the reference's."""
+def test_scan_runs_further_row_chunks_when_a_pose_needs_them(nav_env, batched_scans, spans_and_reference):
+    """A checkerboard field (3307 segments, all in the budget) needs more rows than the first
+    step tests, alone (HEAD_ROWS) and pooled under vmap (POOLED_HEAD_ROWS per pose): the while
+    loop takes the rest, and the ranges still equal the reference's. Also a batch of one
+    cluttered pose beside sparse ones, whose rows the pool spreads over the batch's budget."""
     env = nav_env
     checker = jnp.asarray(np.indices((30, 30)).sum(0) % 2, jnp.uint8)
     section = jax.jit(functools.partial(lidar.hfield_cross_section, origin=env.layout.origin,
@@ -337,9 +338,19 @@ def test_scan_runs_further_row_chunks_when_a_pose_needs_them(nav_env, batched_sc
     assert int(scene.dropped) == 0
     poses = jnp.asarray(random_poses(np.random.default_rng(0), 4))
     rows = jax.vmap(lambda p: jnp.sum((lidar._beam_spans(scene, p, 5.0)[1] + lidar.SPAN - 1) // lidar.SPAN))(poses)
-    assert int(rows.max()) > lidar.HEAD_ROWS + lidar.ROW_CHUNK  # two iterations at least
+    assert int(rows.max()) > lidar.HEAD_ROWS + lidar.ROW_CHUNK  # two iterations at least, alone
+    assert int(rows.sum()) > 4 * (lidar.POOLED_HEAD_ROWS + lidar.POOLED_CHUNK_ROWS)  # and pooled
     scenes = jax.tree.map(lambda a: jnp.broadcast_to(a, (4,) + a.shape), scene)
     assert_scans_agree(batched_scans, scenes, poses, 5.0)
+    spans, reference = spans_and_reference
+    busiest = int(rows.argmax())
+    np.testing.assert_allclose(spans(scene, poses[busiest], max_range=5.0),
+                               reference(scene, poses[busiest], max_range=5.0), atol=EQUAL)
+    # one checkerboard pose among 15 on an empty field (corridor walls only): 16 x 256 rows hold them all
+    empty = section(env.hfield_high(jnp.zeros((30, 30), jnp.uint8)))
+    mixed = jax.tree.map(lambda a, b: jnp.concatenate([a[None], jnp.broadcast_to(b, (15,) + b.shape)]), scene, empty)
+    mixed_poses = jnp.concatenate([poses[busiest][None], jnp.tile(jnp.array([[2.0, 2.25, 0.3]]), (15, 1))])
+    assert_scans_agree(batched_scans, mixed, mixed_poses, 5.0)
 
 
 def segment_distance_reference(p0, p1, q0, q1):

@@ -28,6 +28,8 @@ against it (NavEnvConfig.lidar_scan).
 """
 from __future__ import annotations
 
+import functools
+
 import chex
 import jax
 import jax.numpy as jnp
@@ -369,49 +371,91 @@ def scan(scene: Scene, pose: jax.Array, max_range: float = DEFAULT_RANGE) -> jax
     tested against the beams of its angular interval only (`_beam_spans`), which hold a few
     beams per segment on average where the reference tests all 720. The intervals are cut into
     rows of SPAN consecutive beams (a segment gets ceil(count / SPAN) rows); a row gathers its
-    beams' table entries, and its hits are written into the 720 ranges by a scatter-min. The
-    first HEAD_ROWS rows are always tested (one loop-free step, no host sync on a GPU), further
-    ones ROW_CHUNK at a time in a `lax.while_loop` only while rows remain (under vmap, as many
-    as the batch's busiest pose needs), so no hit is ever dropped.
+    beams' table entries, and its hits are written into the 720 ranges by a scatter-min.
+
+    Rows are tested in a fixed-size first step (loop-free: no host sync on a GPU), any further
+    ones in chunks of a `lax.while_loop` only while rows remain, so no hit is ever dropped.
+    Under `jax.vmap` the rows of the whole batch are pooled (a custom batching rule): the first
+    step tests POOLED_HEAD_ROWS rows per pose of the batch's rows, in whichever poses they
+    fall, so its size follows the batch's mean need, where vmapping one pose's program would
+    size every pose's work by the busiest pose's (on generated maps at collision-free poses
+    the mean need is under half of the maximum). One pose alone tests HEAD_ROWS first, then
+    ROW_CHUNK at a time.
     """
     chex.assert_shape(pose, (3,))
-    pose = jnp.asarray(pose, jnp.float32)
-    origin = (pose[0], pose[1])
-    beams = jnp.pad(_beam_table(pose), ((0, SPAN), (0, 0)))  # rows may run past the last beam
-    first, count = _beam_spans(scene, pose, max_range)
-    rows_of = (count + SPAN - 1) // SPAN  # [2 N]
-    rows_end = jnp.cumsum(rows_of)  # rows of runs 0 .. i
-    total = rows_end[-1]
-    segments = scene.kind.shape[-1]
-    fields = (scene.kind, scene.offset, scene.lo, scene.hi)
+    return _pooled_scan(max_range)(scene, jnp.asarray(pose, jnp.float32))
 
+
+# Rows per pose of a batch's first step under vmap, and per pose of each further chunk: above
+# the mean need of collision-free poses on real and generated maps, so that a batch of a few
+# dozen poses or more rarely takes the loop (its rows' sum concentrates about the mean).
+POOLED_HEAD_ROWS = 256
+POOLED_CHUNK_ROWS = 32
+
+
+@functools.lru_cache(maxsize=None)
+def _pooled_scan(max_range: float):
+    """`scan` at a static `max_range`: one pose through `_scan_rows` with HEAD_ROWS, a vmapped
+    batch through it with the batch's rows pooled (shared by every pose of the batch)."""
+
+    @jax.custom_batching.custom_vmap
+    def one(scene, pose):
+        return _scan_rows(jax.tree.map(lambda x: x[None], scene), pose[None], max_range, HEAD_ROWS, ROW_CHUNK)[0]
+
+    @one.def_vmap
+    def batch(axis_size, in_batched, scene, pose):
+        scene_batched, pose_batched = in_batched
+        scene = jax.tree.map(lambda x, b: x if b else jnp.broadcast_to(x, (axis_size, *x.shape)),
+                             scene, scene_batched)
+        pose = pose if pose_batched else jnp.broadcast_to(pose, (axis_size, *pose.shape))
+        return _scan_rows(scene, pose, max_range, axis_size * POOLED_HEAD_ROWS, axis_size * POOLED_CHUNK_ROWS), True
+
+    return one
+
+
+def _scan_rows(scenes: Scene, poses: jax.Array, max_range: float, head_rows: int, chunk_rows: int) -> jax.Array:
+    """float32 [B, NUM_BEAMS]: `scan` of B scenes (leading axis) from B poses [B, 3], their rows
+    in one list: `head_rows` in a first step, then `chunk_rows` per loop iteration while any
+    remain. Run g = b * 2N + r is pose b's run r of `_beam_spans`; each row finds its run by a
+    running maximum of the runs' start marks (loop-free, no searchsorted)."""
+    batch, segments = poses.shape[0], scenes.kind.shape[-1]
+    width = NUM_BEAMS + SPAN  # each pose's ranges and table, padded: rows may run past the last beam
+    beams = jnp.pad(jax.vmap(_beam_table)(poses), ((0, 0), (0, SPAN), (0, 0))).reshape(batch * width, 5)
+    first, count = (x.reshape(-1) for x in jax.vmap(lambda s, p: _beam_spans(s, p, max_range))(scenes, poses))
+    rows_of = (count + SPAN - 1) // SPAN  # [B 2N]
+    rows_end = jnp.cumsum(rows_of)  # rows of runs 0 .. g
     rows_start = rows_end - rows_of
-    runs = jnp.arange(2 * segments, dtype=jnp.int32)
+    total = rows_end[-1]
+    runs = jnp.arange(batch * 2 * segments, dtype=jnp.int32)
+    fields = tuple(getattr(scenes, f).reshape(-1) for f in ("kind", "offset", "lo", "hi"))  # [B N]
 
     def test_rows(best, row0, size: int):
         """best with the rows row0 .. row0 + size - 1 tested and written in."""
         row = row0 + jnp.arange(size)
-        # the run of each row, loop-free (no searchsorted): the run holding row0, each run that
-        # starts after it marked where it starts, and a running maximum
+        # the run of each row: the run holding row0, each run that starts after it marked where
+        # it starts, and a running maximum
         here = jnp.where((rows_of > 0) & (rows_start >= row0), rows_start - row0, size)
         marks = jnp.full(size, -1, jnp.int32).at[here].max(runs, mode="drop")
-        marks = marks.at[0].max(jnp.minimum(jnp.sum(rows_end <= row0, dtype=jnp.int32), 2 * segments - 1))
+        marks = marks.at[0].max(jnp.minimum(jnp.sum(rows_end <= row0, dtype=jnp.int32), runs.shape[0] - 1))
         run = jax.lax.cummax(marks)
         within = row - rows_start[run]  # the row's place in its run
         used = row < total
+        pose = run // (2 * segments)
         beam = jnp.where(used, first[run] + within * SPAN, 0)  # [R], the row's first beam
         left = jnp.where(used, count[run] - within * SPAN, 0)  # beams of its run from there on
-        kind, offset, lo, hi = (f[run % segments][:, None] for f in fields)
-        window = jax.vmap(lambda k: jax.lax.dynamic_slice_in_dim(beams, k, SPAN))(beam)  # [R, SPAN, 5]
+        segment = pose * segments + run % (2 * segments) % segments
+        kind, offset, lo, hi = (f[segment][:, None] for f in fields)
+        window = jax.vmap(lambda k: jax.lax.dynamic_slice_in_dim(beams, k, SPAN))(pose * width + beam)  # [R, SPAN, 5]
         valid = jnp.arange(SPAN) < left[:, None]
+        origin = (poses[pose, 0][:, None], poses[pose, 1][:, None])
         distance = _hit_distances(window, origin, kind, offset, lo, hi, valid)  # [R, SPAN]
-        return best.at[beam[:, None] + jnp.arange(SPAN)].min(_ordered_bits(distance))
+        return best.at[(pose * width + beam)[:, None] + jnp.arange(SPAN)].min(_ordered_bits(distance))
 
-    best = test_rows(jnp.full(NUM_BEAMS + SPAN, _ordered_bits(jnp.float32(jnp.inf))), 0, HEAD_ROWS)
+    best = test_rows(jnp.full(batch * width, _ordered_bits(jnp.float32(jnp.inf))), 0, head_rows)
     _, best = jax.lax.while_loop(lambda carry: carry[0] < total,
-                                 lambda carry: (carry[0] + ROW_CHUNK, test_rows(carry[1], carry[0], ROW_CHUNK)),
-                                 (jnp.int32(HEAD_ROWS), best))
-    ranges = jax.lax.bitcast_convert_type(best[:NUM_BEAMS], jnp.float32)
+                                 lambda carry: (carry[0] + chunk_rows, test_rows(carry[1], carry[0], chunk_rows)),
+                                 (jnp.int32(head_rows), best))
+    ranges = jax.lax.bitcast_convert_type(best.reshape(batch, width)[:, :NUM_BEAMS], jnp.float32)
     return jnp.minimum(ranges, jnp.float32(max_range)).astype(jnp.float32)
 
 
