@@ -1,14 +1,18 @@
 #!/usr/bin/env bash
 # Issue 28's device call on one card: the LiDAR scan (lidar.scan) beside the brute-force reference
-# (nav.lidar_scan=reference), each figure beside its baseline in the same call; then, in what is
-# left of the call's budget, Base RL at 128 envs under XLA's defaults beside +WHILE command
-# buffers, the paper's 128 envs with ten seeds in one program, scan == reference on the card,
-# and our PPO beside brax's. Run from the repo root with the wheels in .whl (carried):
+# (nav.lidar_scan=reference) and the nav env, the whole GACL loop at 4096 envs and Base RL at the
+# paper's 128 envs, each at HEAD beside a baseline tree (the same command on the source of an
+# earlier commit, in .baseline); then, in what is left of the call's budget, XLA's +WHILE
+# command buffers for both loops at 128 envs, the paper's 128 envs with ten seeds in one program,
+# scan == reference on the card, and our PPO beside brax's. Run from the repo root with the wheels
+# in .whl and the baseline in .baseline (both git-ignored, both carried):
+#   mkdir -p .baseline && git archive 5da5f17 src benchmarks/*.py benchmarks/investigations/*.py | tar -x -C .baseline
 #   bash benchmarks/perf_call.sh              # under 8 minutes on one H100, first compiles included
-#   bash benchmarks/perf_call.sh base128_seeds10 exact_on_card ppo_vs_brax   # only these stages
-# Stages, in order: env_scan gacl_spans gacl_reference base128_default base128_while
-# base128_seeds10 gacl128_seeds10 exact_on_card ppo_vs_brax (the budget rarely reaches the last ones
-# in one call: name them in a second).
+#   bash benchmarks/perf_call.sh gacl128_default gacl128_while base128_seeds10   # only these stages
+# Stages, in order: env_scan env_baseline gacl_spans gacl_baseline base128_default base128_baseline
+# base128_while gacl128_default gacl128_while base128_seeds10 gacl128_seeds10 exact_on_card
+# ppo_vs_brax gacl_reference (the budget rarely reaches the later ones in one call: name them in a
+# second). A *_baseline stage without .baseline fails at once, saying how to make it.
 # PERF_BUDGET (seconds, default 465) bounds the call from its start; a stage that would not fit in
 # what is left is skipped (said so in its log). PERF_SMALL=1 runs every stage at toy sizes (the
 # script's CPU check). What comes back in $OUT: one .log per stage and its --json.
@@ -23,7 +27,7 @@ else
   brax="--outer-steps 40 --evals 3" card=cuda scale=1
 fi
 # `stage` under the call's budget: at most LIMIT seconds (x scale) and what is left, skipped below MIN seconds
-known=" env_scan gacl_spans gacl_reference base128_default base128_while base128_seeds10 gacl128_seeds10 exact_on_card ppo_vs_brax "
+known=" env_scan env_baseline gacl_spans gacl_baseline base128_default base128_baseline base128_while gacl128_default gacl128_while base128_seeds10 gacl128_seeds10 exact_on_card ppo_vs_brax gacl_reference "
 for name in "$@"; do
   [[ "$known" == *" $name "* ]] || { echo "error: unknown stage '$name'; the stages:$known"; exit 2; }
 done
@@ -38,23 +42,36 @@ bounded() {
 nav_env="python3 benchmarks/env_throughput.py --env nav --batch $scan_envs --steps $env_steps"
 gacl="python3 benchmarks/train_throughput.py --env nav --methods gacl --envs $loop_envs --outer-steps 1 --repeats 2 $loop"
 base="python3 benchmarks/train_throughput.py --env nav --methods base --envs $base_envs --outer-steps $base_steps --repeats 2"
-# 1. LiDAR scans/s and nav env steps/s at 16 k envs, the scan beside the reference (one process)
+gacl128="python3 benchmarks/train_throughput.py --env nav --methods gacl --envs $base_envs --outer-steps $base_steps --repeats 2 $loop"
+# the prefix that runs a command on the baseline's source (`stage` runs it through `timeout`,
+# which cannot run a shell function); `false` (a failing stage) without one
+if [ -d .baseline/src ]; then at_baseline="env -C .baseline PYTHONPATH=/tmp/site:$PWD/.baseline/src JAX_COMPILATION_CACHE_DIR=$PWD/.cache_dev/baseline_jax"
+else at_baseline=false; echo "note: no .baseline/src, so the *_baseline stages fail: make it with 'git archive COMMIT src benchmarks/*.py benchmarks/investigations/*.py | tar -x -C .baseline' and carry it"; fi
+# 1. LiDAR scans/s and nav env steps/s at 16 k envs, the scan beside the reference (one process),
+#    then the baseline's scan and env
 bounded env_scan 130 60 $nav_env --variant lidar_scan=spans --variant lidar_scan=reference --json "$OUT/env_scan.json"
-# 2. the whole GACL loop at 4096 envs with either scan (the VAE's length does not enter the loop)
+bounded env_baseline 100 50 $at_baseline $nav_env --json "$OUT/env_baseline.json"
+# 2. the whole GACL loop at 4096 envs, HEAD then the baseline (the VAE's length does not enter the loop)
 bounded gacl_spans 140 60 $gacl --json "$OUT/gacl_spans.json"
-bounded gacl_reference 140 60 $gacl --set nav.lidar_scan=reference --json "$OUT/gacl_reference.json"
-# 3. Base RL at the paper's 128 envs: XLA's defaults beside whole loops as CUDA graphs
+bounded gacl_baseline 140 60 $at_baseline $gacl --json "$OUT/gacl_baseline.json"
+# 3. Base RL at the paper's 128 envs: HEAD, the baseline, and whole loops as CUDA graphs
 bounded base128_default 70 50 $base --json "$OUT/base128_default.json"
+bounded base128_baseline 70 50 $at_baseline $base --json "$OUT/base128_baseline.json"
 XLA_FLAGS=--xla_gpu_enable_command_buffer=+WHILE \
   bounded base128_while 70 50 $base --json "$OUT/base128_while.json"
+# 3a. GACL at 128 envs under XLA's defaults beside +WHILE (is +WHILE the better default for both loops?)
+bounded gacl128_default 90 60 $gacl128 --json "$OUT/gacl128_default.json"
+XLA_FLAGS=--xla_gpu_enable_command_buffer=+WHILE \
+  bounded gacl128_while 90 60 $gacl128 --json "$OUT/gacl128_while.json"
 # 3b. the paper's 128 envs, ten seeds vmapped in one program (session 6's figures in RESULTS.md predate the new scan)
 bounded base128_seeds10 90 50 $base --seeds 10 --json "$OUT/base128_seeds10.json"
-bounded gacl128_seeds10 120 60 python3 benchmarks/train_throughput.py --env nav --methods gacl --envs $base_envs \
-  --outer-steps $base_steps --repeats 2 --seeds 10 $loop --json "$OUT/gacl128_seeds10.json"
+bounded gacl128_seeds10 120 60 $gacl128 --seeds 10 --json "$OUT/gacl128_seeds10.json"
 # 4. scan == scan_reference with the card's arithmetic (generated maps; the real ones too where shared/ holds them)
 JAX_PLATFORMS=$card bounded exact_on_card 90 40 python3 -m pytest -q -p no:cacheprovider tests/test_lidar.py \
   -k "equals_the_reference or spans_hold or further_row_chunks"
 # 5. our PPO beside brax's ppo.train (brax runs through envs.wrappers.brax_trainer_compat on jax >= 0.10)
 bounded ppo_vs_brax 200 100 python3 benchmarks/ppo_vs_brax.py --env nav --preset paper $brax --json "$OUT/ppo_vs_brax.json"
+# 6. the GACL loop at 4096 envs with the brute-force scan (session 18 measured it: 843 k env steps/s)
+bounded gacl_reference 140 60 $gacl --set nav.lidar_scan=reference --json "$OUT/gacl_reference.json"
 echo "=== done after ${SECONDS} s"
 ls -la "$OUT"
