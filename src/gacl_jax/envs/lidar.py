@@ -21,7 +21,8 @@ graze a corner of the cross section within ~10 um, where hit or miss is a matter
 Two scans give the same ranges: `scan_reference` tests every beam against every segment (brute
 force), `scan` (the env's) tests each segment only against the beams of its angular interval as
 seen from the pose, which leaves out nearly all of the reference's pairs (a beam can hit only a
-few segments), and writes its hits into the ranges with a scatter-min. Both use one beam-segment test
+few segments), and writes its hits into the ranges with a scatter-min; under vmap it pools the
+rows of the whole batch, so that its work follows the batch's mean need. Both use one beam-segment test
 (`_hit_distances`) on the same beam table, and `scan`'s pairs hold every pair that hits, so the
 two agree to rounding; the tests hold `scan` to `scan_reference`, and the benchmarks time it
 against it (NavEnvConfig.lidar_scan).
@@ -292,10 +293,11 @@ def scan_reference(scene: Scene, pose: jax.Array, max_range: float = DEFAULT_RAN
 BEAM_STEP = float(FIELD_OF_VIEW / (NUM_BEAMS - 1))  # radians between neighbouring beams
 # Beams a row of `scan` tests: SPAN consecutive beams against one segment.
 SPAN = 16
-# Rows that every `scan` tests in one loop-free step (more than nearly all collision-free poses on
-# real and generated maps need; under vmap a batch needs as many as its busiest pose), and the rows
-# per iteration of the while loop that takes any rest. One step, not a fixed-length loop, keeps
-# the kernels per scan few, which matters where a small batch is bound by launches.
+# Rows that a `scan` of one pose (not vmapped) tests in one loop-free step (more than nearly all
+# collision-free poses on real and generated maps need), and the rows per iteration of the while
+# loop that takes any rest; under vmap, POOLED_HEAD_ROWS and POOLED_CHUNK_ROWS per pose instead.
+# One step, not a fixed-length loop, keeps the kernels per scan few, which matters where a small
+# batch is bound by launches.
 HEAD_ROWS = 512
 ROW_CHUNK = 128
 # metres: a segment this near the origin gets every beam (its angular interval is ill-conditioned
