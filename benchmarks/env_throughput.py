@@ -17,6 +17,10 @@ brax's MJX `ant` on a flat floor, the reference cost of a 3D legged model. For n
 third column times the LiDAR alone (720-beam scans of the same cached scenes, "scans/s", with
 the env's `lidar_scan`: `--variant lidar_scan=reference` times the brute-force baseline), so
 that an env step splits into physics, LiDAR and the rest (observation, reward, auto-reset).
+`--trace DIR` profiles one more call of the env rollout and of the LiDAR rollout (into
+DIR/<row>_<part>) and prints where their device time goes, by op kind and by the source line
+that made each op (`investigations/trace_summary.py`): what the env step's rest is made of. A
+traced call runs op by op on a GPU (no command buffers), so its times are not the timed run's.
 Timings exclude compilation (reported apart); nothing here needs a GPU, but the numbers only
 mean something on one.
 """
@@ -27,6 +31,7 @@ import functools
 import json
 import pathlib
 import platform
+import re
 import sys
 import time
 
@@ -41,9 +46,13 @@ from gacl_jax.envs.navigation import LIDAR_SCANS, NavEnv, NavEnvConfig
 from gacl_jax.envs.quadruped import QuadrupedEnvConfig
 from mujoco import mjx  # after gacl_jax, which imports MJX without its warp noise
 
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent / "investigations"))
+import trace_summary  # noqa: E402
 
-def timed(fn, *args, steps: int) -> dict:
-    """Compile `fn` (jitted) once, then time one call; fn runs `steps` steps per call."""
+
+def timed(fn, *args, steps: int, trace_dir: str | None = None) -> dict:
+    """Compile `fn` (jitted) once, then time one call; fn runs `steps` steps per call. With
+    `trace_dir`, one more call under `jax.profiler.trace`, summarised per step ("profile")."""
     t0 = time.perf_counter()
     compiled = fn.lower(*args).compile()
     compile_s = time.perf_counter() - t0
@@ -51,7 +60,13 @@ def timed(fn, *args, steps: int) -> dict:
     t0 = time.perf_counter()
     jax.block_until_ready(compiled(*args))
     run_s = time.perf_counter() - t0
-    return {"compile_s": compile_s, "run_s": run_s, "steps_per_call": steps}
+    out = {"compile_s": compile_s, "run_s": run_s, "steps_per_call": steps}
+    if trace_dir is not None:
+        with jax.profiler.trace(trace_dir):
+            jax.block_until_ready(compiled(*args))
+        out["profile"] = trace_summary.summarise(trace_summary.load_events(trace_dir), per=steps, top=12,
+                                                 sources=trace_summary.hlo_sources(compiled.as_text()))
+    return out
 
 
 def env_rollout(env, steps: int):
@@ -156,8 +171,10 @@ def parse_variant(text: str, env: str) -> dict:
     return {k: getattr(section, k) for k in overrides}
 
 
-def bench_env(name: str, batch: int, steps: int, seed: int = 0, variant: dict | None = None) -> dict:
-    """variant: overrides of the env's config (ENV_CONFIGS); None for its defaults."""
+def bench_env(name: str, batch: int, steps: int, seed: int = 0, variant: dict | None = None,
+              trace_dir: str | None = None) -> dict:
+    """variant: overrides of the env's config (ENV_CONFIGS); None for its defaults. trace_dir:
+    also profile the env rollout and the LiDAR rollout (their "env_profile", "lidar_profile")."""
     config = None if variant is None else ENV_CONFIGS[name](**variant)
     env = gj.envs.make(name, config)
     key_tasks, key_reset, key_run = jax.random.split(jax.random.key(seed), 3)
@@ -165,15 +182,22 @@ def bench_env(name: str, batch: int, steps: int, seed: int = 0, variant: dict | 
     state = jax.jit(jax.vmap(env.reset))(jax.random.split(key_reset, batch), tasks)
     label = name if variant is None else f"{name}[{','.join(f'{k}={x}' for k, x in variant.items())}]"
     out = {"env": label, "batch": batch, "n_substeps": env.n_substeps, "n_contacts": getattr(env, "n_contacts", None)}
-    t = timed(env_rollout(env, steps), state, key_run, steps=steps)
+    part_dir = None if trace_dir is None else f"{trace_dir}/{re.sub(r'[^A-Za-z0-9]+', '_', label)}_{batch}"
+    t = timed(env_rollout(env, steps), state, key_run, steps=steps,
+              trace_dir=None if part_dir is None else part_dir + "_env")
     out.update(env_compile_s=t["compile_s"], env_steps_per_s=batch * steps / t["run_s"])
+    if "profile" in t:
+        out["env_profile"] = t["profile"]
     leaves, model_of = per_task_models(env, tasks)
     t = timed(physics_rollout(env, model_of, steps), leaves, state.data, key_run, steps=steps)
     out.update(physics_compile_s=t["compile_s"], physics_env_steps_per_s=batch * steps / t["run_s"],
                physics_substeps_per_s=batch * steps * env.n_substeps / t["run_s"])
     if isinstance(env, NavEnv):
-        t = timed(lidar_rollout(env, steps), state.info["scene"], state.data.qpos, key_run, steps=steps)
+        t = timed(lidar_rollout(env, steps), state.info["scene"], state.data.qpos, key_run, steps=steps,
+                  trace_dir=None if part_dir is None else part_dir + "_lidar")
         out.update(lidar_compile_s=t["compile_s"], lidar_scans_per_s=batch * steps / t["run_s"])
+        if "profile" in t:
+            out["lidar_profile"] = t["profile"]
     return out
 
 
@@ -219,6 +243,8 @@ def main(argv=None) -> list[dict]:
                         help="time the env with these overrides of its config (NavEnvConfig, "
                              "QuadrupedEnvConfig), e.g. substeps=3 or "
                              "contacts=feet,solver_iterations=1 (repeatable; default: the env's defaults)")
+    parser.add_argument("--trace", metavar="DIR", help="profile the env and LiDAR rollouts into DIR and print "
+                                                        "their costliest ops and source lines")
     parser.add_argument("--json", type=pathlib.Path, help="write the results here")
     args = parser.parse_args(argv)
     try:
@@ -232,11 +258,15 @@ def main(argv=None) -> list[dict]:
     print(f"{'env':<10} {'batch':>6} {'substeps':>8} {'compile s':>9} {'env steps/s':>12} "
           f"{'phys compile s':>14} {'physics steps/s':>15} {'substeps/s':>12} {'scans/s':>12}")
     for batch in args.batch:
-        rows = [bench_env(args.env, batch, args.steps, variant=x) for x in variants or [None]]
+        rows = [bench_env(args.env, batch, args.steps, variant=x, trace_dir=args.trace) for x in variants or [None]]
         if args.brax_ant:
             rows.append(bench_brax_ant(batch, args.steps))
         for r in rows:
             print(_row(r), flush=True)
+            for part in ("env", "lidar"):
+                if f"{part}_profile" in r:
+                    print(f"# {r['env']} at {batch} envs, the {part} rollout traced:\n"
+                          + trace_summary.format_summary(r[f"{part}_profile"], "env step"), flush=True)
         results.extend(rows)
     if args.json:
         meta = {"device": jax.devices()[0].device_kind, "backend": jax.default_backend(), "jax": jax.__version__,

@@ -8,10 +8,10 @@
 # in .whl and the baseline in .baseline (both git-ignored, both carried):
 #   mkdir -p .baseline && git archive 5da5f17 src benchmarks/*.py benchmarks/investigations/*.py | tar -x -C .baseline
 #   bash benchmarks/perf_call.sh              # under 8 minutes on one H100, first compiles included
-#   bash benchmarks/perf_call.sh gacl128_default gacl128_while base128_seeds10   # only these stages
+#   bash benchmarks/perf_call.sh env_profile gacl128_default gacl128_while   # only these stages
 # Stages, in order: env_scan env_baseline gacl_spans gacl_baseline base128_default base128_baseline
-# base128_while gacl128_default gacl128_while base128_seeds10 gacl128_seeds10 exact_on_card
-# ppo_vs_brax gacl_reference (the budget rarely reaches the later ones in one call: name them in a
+# base128_while env_profile gacl128_default gacl128_while base128_seeds10 gacl128_seeds10
+# exact_on_card ppo_vs_brax gacl_reference (the budget rarely reaches the later ones in one call: name them in a
 # second). A *_baseline stage without .baseline fails at once, saying how to make it.
 # PERF_BUDGET (seconds, default 465) bounds the call from its start; a stage that would not fit in
 # what is left is skipped (said so in its log). PERF_SMALL=1 runs every stage at toy sizes (the
@@ -27,7 +27,7 @@ else
   brax="--outer-steps 40 --evals 3" card=cuda scale=1
 fi
 # `stage` under the call's budget: at most LIMIT seconds (x scale) and what is left, skipped below MIN seconds
-known=" env_scan env_baseline gacl_spans gacl_baseline base128_default base128_baseline base128_while gacl128_default gacl128_while base128_seeds10 gacl128_seeds10 exact_on_card ppo_vs_brax gacl_reference "
+known=" env_scan env_baseline gacl_spans gacl_baseline base128_default base128_baseline base128_while env_profile gacl128_default gacl128_while base128_seeds10 gacl128_seeds10 exact_on_card ppo_vs_brax gacl_reference "
 for name in "$@"; do
   [[ "$known" == *" $name "* ]] || { echo "error: unknown stage '$name'; the stages:$known"; exit 2; }
 done
@@ -59,11 +59,14 @@ bounded base128_default 70 50 $base --json "$OUT/base128_default.json"
 bounded base128_baseline 70 50 $at_baseline $base --json "$OUT/base128_baseline.json"
 XLA_FLAGS=--xla_gpu_enable_command_buffer=+WHILE \
   bounded base128_while 70 50 $base --json "$OUT/base128_while.json"
-# 3a. GACL at 128 envs under XLA's defaults beside +WHILE (is +WHILE the better default for both loops?)
+# 3a. where the nav env step's time goes at 16 k envs: its rollout and the LiDAR's profiled, by op
+#     kind and by source line (traces stay on the machine; the summary is in the log and the json)
+bounded env_profile 120 60 $nav_env --trace /tmp/env_traces --json "$OUT/env_profile.json"
+# 3b. GACL at 128 envs under XLA's defaults beside +WHILE (is +WHILE the better default for both loops?)
 bounded gacl128_default 90 60 $gacl128 --json "$OUT/gacl128_default.json"
 XLA_FLAGS=--xla_gpu_enable_command_buffer=+WHILE \
   bounded gacl128_while 90 60 $gacl128 --json "$OUT/gacl128_while.json"
-# 3b. the paper's 128 envs, ten seeds vmapped in one program (session 6's figures in RESULTS.md predate the new scan)
+# 3c. the paper's 128 envs, ten seeds vmapped in one program (session 6's figures in RESULTS.md predate the new scan)
 bounded base128_seeds10 90 50 $base --seeds 10 --json "$OUT/base128_seeds10.json"
 bounded gacl128_seeds10 120 60 $gacl128 --seeds 10 --json "$OUT/gacl128_seeds10.json"
 # 4. scan == scan_reference with the card's arithmetic (generated maps; the real ones too where shared/ holds them)

@@ -144,11 +144,18 @@ def test_env_throughput_times_the_lidar_it_reports():
 
 
 @pytest.mark.slow
-def test_env_throughput_nav_row_has_the_lidar_column(tmp_path):
+def test_env_throughput_nav_row_has_the_lidar_column_and_its_profiles(tmp_path):
+    """The nav row times the LiDAR alone; --trace profiles the env and LiDAR rollouts, and the
+    LiDAR's device time is found in lidar.py's lines, the env's in the env's and MJX's."""
     out = tmp_path / "nav.json"
-    scripts.load("env_throughput", "benchmarks").main(["--env", "nav", "--batch", "2", "--steps", "1", "--json", str(out)])
+    scripts.load("env_throughput", "benchmarks").main(["--env", "nav", "--batch", "2", "--steps", "1", "--json", str(out),
+                                                       "--trace", str(tmp_path / "traces")])
     (row,) = json.loads(out.read_text())["results"]
     assert row["lidar_scans_per_s"] > 0 and row["env_steps_per_s"] > 0 and row["physics_env_steps_per_s"] > 0
+    lidar_lines = [t for t in row["lidar_profile"]["top_sources"] if t["source"].startswith("envs/lidar.py:")]
+    assert sum(t["share"] for t in lidar_lines) > 0.5
+    env_files = {t["source"].split(":")[0] for t in row["env_profile"]["top_sources"]}
+    assert "envs/lidar.py" in env_files and env_files & {"envs/navigation.py", "_src/smooth.py", "_src/forward.py"}
 
 
 def test_device_stack_imports_without_the_gl_wheels_left_out_of_the_carry():

@@ -95,6 +95,49 @@ def test_trace_summary_reads_a_cpu_profile_of_a_jitted_loop(tmp_path):
         summary.load_events(tmp_path / "nothing")
 
 
+def _two_lines(x):
+    y = jnp.tanh(x @ x)  # the matmul line
+    return jnp.sum(jnp.sin(y) * y, axis=0)  # the elementwise-and-reduce line
+
+
+def test_trace_summary_attributes_device_time_to_source_lines(tmp_path):
+    """hlo_sources maps a compiled module's instructions to the Python lines that made them, and
+    by_source sums a CPU profile's ops per line: both lines of `_two_lines` get time, and
+    nearly all of it goes to lines of this file."""
+    summary = scripts.load("trace_summary", FOLDER)
+    x = jnp.ones((256, 256)) * 0.01
+    compiled = jax.jit(_two_lines).lower(x).compile()
+    sources = summary.hlo_sources(compiled.as_text())
+    lines = {where.split(" ")[0] for where in sources.values()}
+    here = {line for line in lines if line.startswith("tests/test_investigations.py:")}
+    assert len(here) >= 2, sources
+    compiled(x).block_until_ready()
+    with jax.profiler.trace(str(tmp_path)):
+        compiled(x).block_until_ready()
+    events = summary.load_events(tmp_path)
+    ranked = summary.by_source(events, sources)
+    ours = [r for r in ranked if r["source"].startswith("tests/test_investigations.py:")]
+    assert len(ours) >= 2 and sum(r["share"] for r in ours) > 0.5
+    assert summary.summarise(events, top=3, sources=sources)["top_sources"] == summary.by_source(events, sources, 3)
+    assert "by source line" in summary.format_summary(summary.summarise(events, sources=sources))
+
+
+def test_trace_summary_finds_gpu_kernels_by_their_fusion_names():
+    """A GPU kernel is named after its fusion with '.' written '_' (or carries the instruction in
+    its hlo_op argument): both find the instruction's line; unknown ops sum under "(other)"."""
+    summary = scripts.load("trace_summary", FOLDER)
+    sources = {"loop_add_fusion.3": "envs/lidar.py:10 (scan)", "gemm.7": "agents/ppo.py:20 (act)"}
+    trace = _gpu_like_trace()
+    trace[-3]["args"] = {"hlo_op": "gemm.7"}  # the "XLA Ops" line's copy is not a stream op
+    for e in trace:
+        if e.get("name") == "gemm.7":
+            e["args"] = {"hlo_op": "gemm.7"}
+    ranked = {r["source"]: (r["count"], r["s"]) for r in summary.by_source(trace, sources)}
+    assert ranked["agents/ppo.py:20 (act)"] == (1, pytest.approx(20e-6))
+    assert ranked["envs/lidar.py:10 (scan)"] == (1, pytest.approx(10e-6))  # loop_add_fusion_3
+    assert ranked["(other)"] == (2, pytest.approx(9e-6))  # loop_add_fusion_4 and the copy
+
+
 def test_cost_split_times_and_counts_every_part(tmp_path):
     """Every part of the nav outer step is timed and traced: the gacl outer step is the 100 %
     the shares are of, and it executes more device ops than the env-step rollout it contains,

@@ -105,7 +105,60 @@ def op_kind(name: str) -> str:
     return re.sub(r"([._]\d+)+$", "", name)
 
 
-def summarise(events: list[dict], per: float = 1.0, top: int = 10) -> dict:
+def hlo_sources(hlo_text: str) -> dict[str, str]:
+    """{instruction name: "file:line (function)"} of a compiled module (`compiled.as_text()`):
+    the Python line that made each instruction (a fusion: its root's), read from the module's
+    FileNames, FunctionNames, FileLocations and StackFrames tables and each instruction's
+    `stack_frame_id`; JAX records the innermost frame outside itself, so a line of ours or of
+    MJX's. Only each instruction's own frame is read, not the chain of its parents."""
+    tables: dict[str, dict[int, str]] = {}
+    section = None
+    for line in hlo_text.splitlines():
+        if line in ("FileNames", "FunctionNames", "FileLocations", "StackFrames"):
+            section = tables.setdefault(line, {})
+            continue
+        entry = re.match(r"(\d+) (.*)$", line) if section is not None else None
+        if entry is None:
+            section = None
+            continue
+        section[int(entry.group(1))] = entry.group(2).strip('"')
+
+    def field(text: str, name: str) -> int:
+        return int(re.search(rf"\b{name}=(\d+)", text).group(1))
+
+    files, functions = tables.get("FileNames", {}), tables.get("FunctionNames", {})
+    places = {}
+    for i, text in tables.get("FileLocations", {}).items():
+        path = files.get(field(text, "file_name_id"), "?")
+        places[i] = f"{'/'.join(path.split('/')[-2:])}:{field(text, 'line')} ({functions.get(field(text, 'function_name_id'), '?')})"
+    frames = {i: places.get(field(text, "file_location_id"), "?") for i, text in tables.get("StackFrames", {}).items()}
+    out = {}
+    for match in re.finditer(r"^\s*(?:ROOT )?%([\w.\-]+) = .*stack_frame_id=(\d+)", hlo_text, re.MULTILINE):
+        out[match.group(1)] = frames.get(int(match.group(2)), "?")
+    return out
+
+
+def by_source(events: list[dict], sources: dict[str, str], top: int = 12) -> list[dict]:
+    """The device ops' time summed per source line (`hlo_sources`), the costliest first: an op
+    is looked up by its `hlo_op` argument or its name (a GPU kernel is named after its fusion,
+    '.' written '_'); ops of no known instruction sum under "(other)"."""
+    lookup = dict(sources)
+    lookup.update({name.replace(".", "_"): where for name, where in sources.items()})
+    totals: dict[str, list[float]] = collections.defaultdict(lambda: [0, 0.0])
+    busy = 0.0
+    for evs in device_ops(events).values():
+        for e in evs:
+            where = lookup.get(e.get("args", {}).get("hlo_op", e["name"]), lookup.get(e["name"], "(other)"))
+            totals[where][0] += 1
+            totals[where][1] += e["dur"]
+            busy += e["dur"]
+    ranked = sorted(totals.items(), key=lambda kv: -kv[1][1])[:top]
+    return [{"source": k, "count": c, "s": d * 1e-6, "share": d / busy if busy else 0.0} for k, (c, d) in ranked]
+
+
+def summarise(events: list[dict], per: float = 1.0, top: int = 10, sources: dict[str, str] | None = None) -> dict:
+    """The ops, busy time and costliest op kinds of a trace (see the module's docstring); with
+    `sources` (`hlo_sources` of the traced module), also its costliest source lines."""
     ops = device_ops(events)
     if not ops:
         raise ValueError("the trace holds no device ops (did the traced program run inside the trace?)")
@@ -124,7 +177,8 @@ def summarise(events: list[dict], per: float = 1.0, top: int = 10) -> dict:
             "busy_share": busy_us / (span_us * len(ops)) if span_us > 0 else 0.0,
             "mean_op_us": busy_us / len(all_ops), "host_syncs": syncs, "host_syncs_per_unit": syncs / per,
             "top": [{"op": k, "count": c, "s": d * 1e-6, "share": d / busy_us if busy_us else 0.0}
-                    for k, (c, d) in ranked]}
+                    for k, (c, d) in ranked],
+            "top_sources": None if sources is None else by_source(events, sources, top)}
 
 
 def format_summary(s: dict, unit: str = "unit") -> str:
@@ -132,6 +186,9 @@ def format_summary(s: dict, unit: str = "unit") -> str:
              f"{s['span_s']:.3f} s ({100 * s['busy_share']:.0f} %), {s['mean_op_us']:.1f} us per op, "
              f"{s['host_syncs']:,} device-to-host copies ({s['host_syncs_per_unit']:,.0f} per {unit})"]
     lines += [f"  {t['share']:6.1%} {t['s']:8.3f} s {t['count']:>8,} x {t['op']}" for t in s["top"]]
+    if s.get("top_sources"):
+        lines.append("  by source line (ops summed; shares of the ops' summed time):")
+        lines += [f"  {t['share']:6.1%} {t['s']:8.3f} s {t['count']:>8,} x {t['source']}" for t in s["top_sources"]]
     return "\n".join(lines)
 
 
