@@ -18,6 +18,7 @@
 # script's CPU check). What comes back in $OUT: one .log per stage and its --json.
 set -u
 . benchmarks/device_prelude.sh || exit 1
+OUT=$(cd "$OUT" && pwd)  # absolute: the baseline stages run in .baseline
 budget=${PERF_BUDGET:-465}
 if [ -n "${PERF_SMALL:-}" ]; then  # toy sizes: every stage's command line, in minutes on a CPU
   scan_envs=8 loop_envs=4 base_envs=4 env_steps=2 loop="--rollout-steps 4 --set vae.steps=2" base_steps=1
