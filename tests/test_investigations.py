@@ -128,10 +128,9 @@ def test_trace_summary_finds_gpu_kernels_by_their_fusion_names():
     summary = scripts.load("trace_summary", FOLDER)
     sources = {"loop_add_fusion.3": "envs/lidar.py:10 (scan)", "gemm.7": "agents/ppo.py:20 (act)"}
     trace = _gpu_like_trace()
-    trace[-3]["args"] = {"hlo_op": "gemm.7"}  # the "XLA Ops" line's copy is not a stream op
     for e in trace:
-        if e.get("name") == "gemm.7":
-            e["args"] = {"hlo_op": "gemm.7"}
+        if e.get("name") == "gemm.7":  # a library kernel: its own name, the instruction in hlo_op
+            e["name"], e["args"] = "sm90_xmma_gemm_f32f32_tn", {"hlo_op": "gemm.7"}
     ranked = {r["source"]: (r["count"], r["s"]) for r in summary.by_source(trace, sources)}
     assert ranked["agents/ppo.py:20 (act)"] == (1, pytest.approx(20e-6))
     assert ranked["envs/lidar.py:10 (scan)"] == (1, pytest.approx(10e-6))  # loop_add_fusion_3

@@ -445,7 +445,7 @@ def _scan_rows(scenes: Scene, poses: jax.Array, max_range: float, head_rows: int
         pose = run // (2 * segments)
         beam = jnp.where(used, first[run] + within * SPAN, 0)  # [R], the row's first beam
         left = jnp.where(used, count[run] - within * SPAN, 0)  # beams of its run from there on
-        segment = pose * segments + run % (2 * segments) % segments
+        segment = pose * segments + run % segments  # run b 2N + r: segment r % N of pose b
         kind, offset, lo, hi = (f[segment][:, None] for f in fields)
         window = jax.vmap(lambda k: jax.lax.dynamic_slice_in_dim(beams, k, SPAN))(pose * width + beam)  # [R, SPAN, 5]
         valid = jnp.arange(SPAN) < left[:, None]
