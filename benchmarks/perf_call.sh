@@ -2,16 +2,17 @@
 # Issue 28's device call on one card: the LiDAR scan (lidar.scan) beside the brute-force reference
 # (nav.lidar_scan=reference) and the nav env, the whole GACL loop at 4096 envs and Base RL at the
 # paper's 128 envs, each at HEAD beside a baseline tree (the same command on the source of an
-# earlier commit, in .baseline); then, in what is left of the call's budget, XLA's +WHILE
-# command buffers for both loops at 128 envs, the paper's 128 envs with ten seeds in one program,
-# scan == reference on the card, and our PPO beside brax's. Run from the repo root with the wheels
+# earlier commit, in .baseline, run under the same XLA flags); then, in what is left of the call's
+# budget, both loops at 128 envs under XLA's own command-buffer list beside the library's +WHILE
+# default (cli.XLA_DEFAULTS) and training bitwise the same under both, the paper's 128 envs with
+# ten seeds in one program, scan == reference on the card, and our PPO beside brax's. Run from the repo root with the wheels
 # in .whl and the baseline in .baseline (both git-ignored, both carried):
 #   mkdir -p .baseline && git archive 5da5f17 src benchmarks/*.py benchmarks/investigations/*.py | tar -x -C .baseline
 #   bash benchmarks/perf_call.sh              # under 8 minutes on one H100, first compiles included
-#   bash benchmarks/perf_call.sh env_profile gacl128_default gacl128_while   # only these stages
+#   bash benchmarks/perf_call.sh env_profile gacl128_default gacl128_xla_own   # only these stages
 # Stages, in order: env_scan env_baseline gacl_spans gacl_baseline base128_default base128_baseline
-# base128_while env_profile gacl128_default gacl128_while base128_seeds10 gacl128_seeds10
-# exact_on_card ppo_vs_brax gacl_reference (the budget rarely reaches the later ones in one call: name them in a
+# base128_xla_own env_profile gacl128_default gacl128_xla_own while_unchanged base128_seeds10
+# gacl128_seeds10 exact_on_card ppo_vs_brax gacl_reference (the budget rarely reaches the later ones in one call: name them in a
 # second). A *_baseline stage without .baseline fails at once, saying how to make it.
 # PERF_BUDGET (seconds, default 465) bounds the call from its start; a stage that would not fit in
 # what is left is skipped (said so in its log). PERF_SMALL=1 runs every stage at toy sizes (the
@@ -28,7 +29,7 @@ else
   brax="--outer-steps 40 --evals 3" card=cuda scale=1
 fi
 # `stage` under the call's budget: at most LIMIT seconds (x scale) and what is left, skipped below MIN seconds
-known=" env_scan env_baseline gacl_spans gacl_baseline base128_default base128_baseline base128_while env_profile gacl128_default gacl128_while base128_seeds10 gacl128_seeds10 exact_on_card ppo_vs_brax gacl_reference "
+known=" env_scan env_baseline gacl_spans gacl_baseline base128_default base128_baseline base128_xla_own env_profile gacl128_default gacl128_xla_own while_unchanged base128_seeds10 gacl128_seeds10 exact_on_card ppo_vs_brax gacl_reference "
 for name in "$@"; do
   [[ "$known" == *" $name "* ]] || { echo "error: unknown stage '$name'; the stages:$known"; exit 2; }
 done
@@ -45,8 +46,11 @@ gacl="python3 benchmarks/train_throughput.py --env nav --methods gacl --envs $lo
 base="python3 benchmarks/train_throughput.py --env nav --methods base --envs $base_envs --outer-steps $base_steps --repeats 2"
 gacl128="python3 benchmarks/train_throughput.py --env nav --methods gacl --envs $base_envs --outer-steps $base_steps --repeats 2 $loop"
 # the prefix that runs a command on the baseline's source (`stage` runs it through `timeout`,
-# which cannot run a shell function); `false` (a failing stage) without one
-if [ -d .baseline/src ]; then at_baseline="env -C .baseline PYTHONPATH=/tmp/site:$PWD/.baseline/src JAX_COMPILATION_CACHE_DIR=$PWD/.cache_dev/baseline_jax"
+# which cannot run a shell function), under HEAD's command-buffer default (a baseline from before
+# it sets only the autotuner flag), so that the two trees differ in their code alone; `false` (a
+# failing stage) without one
+xla_own="--xla_gpu_enable_command_buffer=-WHILE"  # XLA's own command-buffer list (cli.XLA_DEFAULTS)
+if [ -d .baseline/src ]; then at_baseline="env -C .baseline PYTHONPATH=/tmp/site:$PWD/.baseline/src JAX_COMPILATION_CACHE_DIR=$PWD/.cache_dev/baseline_jax XLA_FLAGS=--xla_gpu_enable_command_buffer=+WHILE"
 else at_baseline=false; echo "note: no .baseline/src, so the *_baseline stages fail: make it with 'git archive COMMIT src benchmarks/*.py benchmarks/investigations/*.py | tar -x -C .baseline' and carry it"; fi
 # 1. LiDAR scans/s and nav env steps/s at 16 k envs, the scan beside the reference (one process),
 #    then the baseline's scan and env
@@ -55,18 +59,20 @@ bounded env_baseline 100 50 $at_baseline $nav_env --json "$OUT/env_baseline.json
 # 2. the whole GACL loop at 4096 envs, HEAD then the baseline (the VAE's length does not enter the loop)
 bounded gacl_spans 140 60 $gacl --json "$OUT/gacl_spans.json"
 bounded gacl_baseline 140 60 $at_baseline $gacl --json "$OUT/gacl_baseline.json"
-# 3. Base RL at the paper's 128 envs: HEAD, the baseline, and whole loops as CUDA graphs
+# 3. Base RL at the paper's 128 envs: HEAD (whole loops as CUDA graphs), the baseline, and HEAD
+#    under XLA's own command-buffer list
 bounded base128_default 70 50 $base --json "$OUT/base128_default.json"
 bounded base128_baseline 70 50 $at_baseline $base --json "$OUT/base128_baseline.json"
-XLA_FLAGS=--xla_gpu_enable_command_buffer=+WHILE \
-  bounded base128_while 70 50 $base --json "$OUT/base128_while.json"
+XLA_FLAGS=$xla_own bounded base128_xla_own 70 50 $base --json "$OUT/base128_xla_own.json"
 # 3a. where the nav env step's time goes at 16 k envs: its rollout and the LiDAR's profiled, by op
 #     kind and by source line (traces stay on the machine; the summary is in the log and the json)
 bounded env_profile 120 60 $nav_env --trace /tmp/env_traces --json "$OUT/env_profile.json"
-# 3b. GACL at 128 envs under XLA's defaults beside +WHILE (is +WHILE the better default for both loops?)
+# 3b. GACL at 128 envs under the +WHILE default beside XLA's own list, and a tiny GACL run's
+#     final state and metrics bitwise the same under both (and under XLA's list twice)
 bounded gacl128_default 90 60 $gacl128 --json "$OUT/gacl128_default.json"
-XLA_FLAGS=--xla_gpu_enable_command_buffer=+WHILE \
-  bounded gacl128_while 90 60 $gacl128 --json "$OUT/gacl128_while.json"
+XLA_FLAGS=$xla_own bounded gacl128_xla_own 90 60 $gacl128 --json "$OUT/gacl128_xla_own.json"
+JAX_PLATFORMS=$card bounded while_unchanged 200 100 python3 -m pytest -q -p no:cacheprovider tests/test_xla_defaults.py \
+  -k bitwise_unchanged -rs
 # 3c. the paper's 128 envs, ten seeds vmapped in one program (session 6's figures in RESULTS.md predate the new scan)
 bounded base128_seeds10 90 50 $base --seeds 10 --json "$OUT/base128_seeds10.json"
 bounded gacl128_seeds10 120 60 $gacl128 --seeds 10 --json "$OUT/gacl128_seeds10.json"

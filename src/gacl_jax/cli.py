@@ -24,25 +24,36 @@ import sys
 
 from gacl_jax.validation import GaclError
 
-# XLA's GPU fusion autotuner (on by default) compiles the batched LiDAR reduction of the nav env
-# for minutes at >= 1024 envs (benchmarks/RESULTS.md), so the scripts turn it off. Only for the
-# jaxlib versions known to have the flag: an unknown flag in XLA_FLAGS is a fatal error.
-FUSION_AUTOTUNER = "--xla_gpu_experimental_enable_fusion_autotuner"
+# The library's XLA defaults, each set only where the user's XLA_FLAGS leaves its flag out, and
+# only for the jaxlib versions known to have the flags (an unknown flag in XLA_FLAGS is fatal):
+# - XLA's GPU fusion autotuner (on by default) compiles the batched LiDAR reduction of the nav
+#   env for minutes at >= 1024 envs (benchmarks/RESULTS.md), so it is turned off.
+# - XLA runs straight-line fusions as CUDA graphs but leaves each `while` iteration to the host;
+#   at the paper's 128 envs the loops are latency-bound, and whole loops as graphs (+WHILE, added
+#   to XLA's own list) are faster for Base RL and GACL alike (RESULTS.md, issue 28). The graphs
+#   launch the same kernels: on a GPU, tests/test_xla_defaults.py holds training to bitwise the
+#   same results. `--xla_gpu_enable_command_buffer=-WHILE` in XLA_FLAGS keeps XLA's own list.
+XLA_DEFAULTS = {
+    "--xla_gpu_experimental_enable_fusion_autotuner": "false",
+    "--xla_gpu_enable_command_buffer": "+WHILE",
+}
 
 
 def set_xla_defaults() -> None:
-    """Add `FUSION_AUTOTUNER=false` to $XLA_FLAGS, unless the user set that flag or
-    GACL_JAX_XLA_DEFAULTS=0, or jaxlib is outside the versions known to have it. Scripts call it
-    before their first computation (jax reads XLA_FLAGS when its backend starts)."""
+    """Add each of `XLA_DEFAULTS` (the fusion autotuner off, +WHILE command buffers) to
+    $XLA_FLAGS whose flag the user did not set, unless GACL_JAX_XLA_DEFAULTS=0 or jaxlib is outside
+    the versions known to have them. Scripts call it before their first computation (jax reads
+    XLA_FLAGS once, when its backend starts); a notebook calls it before its first jax operation."""
     flags = os.environ.get("XLA_FLAGS", "")
-    if FUSION_AUTOTUNER in flags or os.environ.get("GACL_JAX_XLA_DEFAULTS") == "0":
+    if os.environ.get("GACL_JAX_XLA_DEFAULTS") == "0":
         return
     try:
         jaxlib = tuple(int(x) for x in importlib.metadata.version("jaxlib").split(".")[:2])
     except (importlib.metadata.PackageNotFoundError, ValueError):
         return
     if (0, 10) <= jaxlib <= (0, 11):
-        os.environ["XLA_FLAGS"] = f"{flags} {FUSION_AUTOTUNER}=false".strip()
+        added = [f"{flag}={value}" for flag, value in XLA_DEFAULTS.items() if flag not in flags]
+        os.environ["XLA_FLAGS"] = " ".join([flags, *added]).strip()
 
 
 def entry_point(main):
