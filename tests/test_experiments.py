@@ -409,6 +409,28 @@ def test_reproduce_learning_curve_has_points_only_where_episodes_ended(monkeypat
     np.testing.assert_allclose(y, [0.2, 0.2, 0.4])
 
 
+@settings(max_examples=20, deadline=None)
+@given(st.lists(st.floats(width=32, allow_nan=True, allow_infinity=True), min_size=1, max_size=40))
+def test_metrics_csv_keeps_every_float32_bit_in_its_shortest_text(values):
+    """Each float32 metric is written as the shortest text that reads back as the same float32
+    (at most 9 significant digits, not the 17 of its float64 repr); an integer metric reads back
+    as itself. Arbitrary float32 values: subnormals, -0.0 and non-finite ones too."""
+    import tempfile
+
+    x = np.asarray(values, np.float32)
+    with tempfile.TemporaryDirectory() as d:
+        path = pathlib.Path(d) / experiment.METRICS_FILE
+        experiment._append_metrics(path, {"a/x": x[None], "count": np.arange(x.size, dtype=np.int32)[None]}, start=0)
+        back = experiment.read_metrics(path)
+        written = [line.split(",")[2] for line in path.read_text().splitlines()[1:]]
+    number = ~np.isnan(x)
+    np.testing.assert_array_equal(back["a/x"].astype(np.float32)[number].view(np.int32), x[number].view(np.int32))
+    assert np.all(np.isnan(back["a/x"][~number]))
+    np.testing.assert_array_equal(back["count"], np.arange(x.size))
+    digits = [t.lstrip("-").split("e")[0].replace(".", "").strip("0") for t in written]
+    assert max(len(t) for t in digits) <= 9, written
+
+
 def test_metrics_read_the_same_from_csv_and_gzip_and_find_metrics_prefers_the_live_file(tmp_path):
     import gzip
 

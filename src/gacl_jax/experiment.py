@@ -32,7 +32,6 @@ import hashlib
 import importlib.metadata
 import io
 import json
-import math
 import os
 import pathlib
 import socket
@@ -585,8 +584,13 @@ def load_snapshots(out_dir: str | pathlib.Path) -> dict[int, dict[str, np.ndarra
 
 
 def _fmt(x) -> str:
-    x = float(x)
-    return repr(x) if math.isfinite(x) else str(x)
+    """The shortest text that reads back as the same value of its own float type: a float32 metric
+    takes at most 9 significant digits, not float64's 17 (a third fewer bytes gzipped), and loses
+    nothing; integers and bools as floats (`1.0`), non-finite values as `nan`, `inf`, `-inf`."""
+    x = np.asarray(x)
+    if not np.issubdtype(x.dtype, np.floating):
+        x = x.astype(np.float64)
+    return str(x[()])
 
 
 def _truncate_metrics(path: pathlib.Path, step: int) -> None:
