@@ -496,6 +496,14 @@ def planned_runs() -> list[tuple[str, str, str, str]]:
     return order
 
 
+def device_call(env: str, method: str) -> str:
+    """The settings of a run's device calls: a quadruped run with an antagonist (about 11 minutes
+    of training on an H100, and a checkpoint too large to come back) takes two calls of 8.3
+    minutes each on one warm machine, not three of the default 6.5 (session 19: its first call's
+    VAE pretraining and each call's compile cost about 100 and 40 s)."""
+    return "PROTOCOL_MINUTES=8.3 " if env == "quadruped" and method in WITH_ANTAGONIST else ""
+
+
 def plan(args) -> int:
     """Every run of the protocol (`planned_runs`), done or to do, each with its device call."""
     results = pathlib.Path(args.results)
@@ -506,7 +514,8 @@ def plan(args) -> int:
                    f"--method {method} --time-limit 7")
         spec = f"{env}/{reference}/{budget}/{method}"  # benchmarks/protocol_call.sh's run spec, for a device call
         if not runs:
-            print(f"todo   {command}   # device: bash benchmarks/protocol_call.sh {spec}")
+            print(f"todo   {command}   # device: {device_call(env, method)}bash benchmarks/protocol_call.sh {spec}"
+                  + ("   (twice in a row on one warm machine: its checkpoint stays there)" if device_call(env, method) else ""))
         elif have < want:  # further seeds in a run of their own base seed
             more = runs[-1][0] + 1
             print(f"short  {command} --seeds {want - have} --base-seed {more}   ({have} of {want} seeds)"

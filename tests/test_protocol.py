@@ -203,6 +203,10 @@ def test_protocol_pools_a_runs_further_seeds_and_plans_the_missing_ones(tmp_path
            "--method gacl --time-limit 7 --seeds 2 --base-seed 1   (3 of 5 seeds)" \
            "   # device: PROTOCOL_SEEDS=2 bash benchmarks/protocol_call.sh nav/barn250/student/gacl/1" in plan
     assert "--method clutr --time-limit 7   # device: bash benchmarks/protocol_call.sh nav/barn250/student/clutr" in plan
+    # a quadruped run with an antagonist: two long calls on one warm machine; one without: the default
+    assert "--method gacl --time-limit 7   # device: PROTOCOL_MINUTES=8.3 bash benchmarks/protocol_call.sh " \
+           "quadruped/generated250/student/gacl   (twice in a row on one warm machine" in plan
+    assert "--method base --time-limit 7   # device: bash benchmarks/protocol_call.sh quadruped/" in plan
     assert "done   python experiments/protocol.py run --env nav --reference barn250 --budget student --method base " in plan
     _fake_run(protocol, tmp_path, "gacl", [0.9, 1.0], base_seed=1, kl=[[0.01, 6.5], [0.3, 0.02]])
     _fake_run(protocol, tmp_path, "gacl", [0.0] * 5, tag="kl005")  # investigation runs stay out of plan and tables
