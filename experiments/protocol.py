@@ -121,7 +121,15 @@ class Investigation:
         return f"{self.env}/{self.reference}/student/{self.method}" + (f"/{self.base_seed}" if self.base_seed else "")
 
 
+# The paper's 128 envs at the same 25.2 M student env steps: 1536 outer steps instead of 384, so
+# 4x the teacher's PPO updates (the protocol's 512 envs gave it 192 per seed, the paper's 5000
+# epochs 2500; its tasks passed the reference tasks' difficulty only late in the run).
+PAPER_ENVS = ("num_envs=128", "num_outer_steps=1536")
 INVESTIGATIONS = (
+    Investigation("envs128", "nav", "barn250", "gacl", PAPER_ENVS,
+                  "at the paper's 128 envs (4x the teacher's updates, the same student env steps), does the "
+                  "teacher pass the reference tasks' difficulty sooner, and GACL gain over Base RL at 128 envs?"),
+    Investigation("envs128", "nav", "barn250", "base", PAPER_ENVS, "Base RL at 128 envs: envs128's baseline"),
     Investigation("kl005", "nav", "barn250", "gacl", ("student.target_kl=0.05",),
                   "does PPO's KL guard keep base seed 1's first seed from collapsing?", base_seed=1, seeds=2),
     Investigation("eps01", "nav", "barn50", "gacl", ("curriculum.epsilon=0.1",),
@@ -460,6 +468,14 @@ def investigation_lines(results: pathlib.Path) -> list[str]:
             was = before["reports"][name]["per_seed"]["success"][:len(seeds)] if before and name in before["reports"] else None
             lines.append(f"  - {name}: " + ", ".join(f"{x:.3f}" for x in seeds)
                          + (" (the protocol's run: " + ", ".join(f"{x:.3f}" for x in was) + ")" if was else ""))
+    for tag in dict.fromkeys(job.tag for job in INVESTIGATIONS):  # gacl and base under one tag: their difference
+        files = {job.method: run_folder(results, job.env, job.reference, "student", job.method, job.base_seed, tag)
+                 / "evaluation.json" for job in INVESTIGATIONS if job.tag == tag and job.method in ("gacl", "base")}
+        if len(files) == 2 and all(f.is_file() for f in files.values()):
+            reports = {m: json.loads(f.read_text())["reports"] for m, f in files.items()}
+            lines.append(f"- **{tag}**, gacl - base in points [95 % interval]: " + ", ".join(
+                f"{name} {_difference_cell(reports['gacl'][name], reports['base'][name])}"
+                for name in reports["gacl"] if name in reports["base"]))
     if lines:
         lines = ["## Investigations (`protocol.py plan` lists them)", "",
                  "Per-seed success of each, beside the seeds of the protocol's run it reran:", ""] + lines + [""]

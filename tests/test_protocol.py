@@ -316,6 +316,29 @@ def test_investigations_are_planned_and_tabulated_beside_the_run_they_rerun(tmp_
     assert "  - generated: 0.940, 0.930 (the protocol's run: 0.950, 0.350)" in table
 
 
+def test_an_investigation_of_gacl_and_base_under_one_tag_is_tabulated_as_their_difference(tmp_path, capsys):
+    """envs128 reruns gacl and base at the paper's 128 envs with 4x the outer steps (the same
+    student env steps): both are planned, and once both are evaluated tables prints gacl - base."""
+    protocol = scripts.load("protocol")
+    jobs = [j for j in protocol.INVESTIGATIONS if j.tag == "envs128"]
+    assert sorted(j.method for j in jobs) == ["base", "gacl"]
+    cfg = protocol.config("nav", "gacl", "student", overrides=dict(item.split("=") for item in jobs[0].sets))
+    size = protocol.SIZES["nav"]
+    assert cfg.num_envs == 128 and cfg.num_envs * cfg.num_outer_steps == size["num_envs"] * size["num_outer_steps"]
+    _fake_run(protocol, tmp_path, "base", [0.5] * 5)
+    protocol.main(["--results", str(tmp_path), "plan"])
+    plan = capsys.readouterr().out
+    for method in ("gacl", "base"):
+        assert (f'PROTOCOL_SET="num_envs=128 num_outer_steps=1536" PROTOCOL_TAG=envs128 bash '
+                f"benchmarks/protocol_call.sh nav/barn250/student/{method}") in plan
+    _fake_run(protocol, tmp_path, "gacl", [0.9, 0.8, 0.9, 0.8, 0.9], tag="envs128")
+    protocol.main(["--results", str(tmp_path), "tables"])
+    assert "gacl - base" not in capsys.readouterr().out  # base's rerun still missing
+    _fake_run(protocol, tmp_path, "base", [0.7] * 5, tag="envs128")
+    protocol.main(["--results", str(tmp_path), "tables"])
+    assert "- **envs128**, gacl - base in points [95 % interval]: generated +16.0 [" in capsys.readouterr().out
+
+
 def test_a_script_piped_into_a_reader_that_stops_early_ends_quietly(tmp_path):
     """`protocol.py plan | true`: the reader is gone before the script's first line (it imports
     for seconds first), and the script ends without a BrokenPipeError traceback."""
