@@ -284,15 +284,19 @@ def test_each_investigation_changes_the_protocols_setting_of_a_run_it_has():
     from gacl_jax.config import parse_overrides
 
     protocol = scripts.load("protocol")
-    assert len({job.tag for job in protocol.INVESTIGATIONS}) == len(protocol.INVESTIGATIONS)
+    folders = {(job.tag, job.method, job.base_seed) for job in protocol.INVESTIGATIONS}  # each its own folder
+    assert len(folders) == len(protocol.INVESTIGATIONS)
     for job in protocol.INVESTIGATIONS:
         assert job.reference in protocol.REFERENCES[job.env] and job.method in protocol.MAIN + protocol.ABLATIONS
         overrides = parse_overrides(list(job.sets))
         changed = protocol.config(job.env, job.method, "student", overrides=overrides).to_dict()
         plain = protocol.config(job.env, job.method, "student").to_dict()
         for dotted, value in overrides.items():
-            section, field = dotted.split(".")
-            assert str(changed[section][field]) == value and changed[section][field] != plain[section][field], dotted
+            *sections, field = dotted.split(".")
+            now, before = changed, plain
+            for section in sections:
+                now, before = now[section], before[section]
+            assert str(now[field]) == value and now[field] != before[field], dotted
 
 
 def test_investigations_are_planned_and_tabulated_beside_the_run_they_rerun(tmp_path, capsys):
