@@ -4,6 +4,8 @@
     python experiments/teacher_check.py --legacy     # adds the old defaults (no return normalisation,
                                                      # grounded slots in the policy loss, H_T = 16)
     python experiments/teacher_check.py --students shared --regret-noise 1.0   # the real env's case
+    python experiments/teacher_check.py --slots 512 --steps 384 --set teacher.num_minibatches=64
+                                                     # a run's budget, a teacher setting changed
 
 A stand-in for the student and antagonist rollouts that costs nothing, so the teacher's own
 learning can be measured over the paper's 5000 outer steps on a CPU. Each of the S task slots
@@ -70,17 +72,19 @@ def best_difficulty(competence: jax.Array) -> tuple[jax.Array, jax.Array]:
     return DIFFICULTY_GRID[jnp.argmax(regret, 1)], jnp.max(regret, 1)
 
 
-def teacher_config(horizon: int, legacy: bool = False, num_slots: int = 128, epsilon: float = 0.25):
+def teacher_config(horizon: int, legacy: bool = False, num_slots: int = 128, epsilon: float = 0.25,
+                   overrides: dict | None = None):
     """The paper's teacher (lr 1e-4, 10 epochs, gamma 0.99, the library's network) over
-    `num_slots` slots with H_T = horizon; legacy: the defaults before return normalisation and
-    grounded-slot masking."""
+    `num_slots` slots with H_T = horizon, then `overrides` (dotted config fields, `--set`); legacy:
+    the defaults before return normalisation and grounded-slot masking."""
     import gacl_jax as gj
 
     cfg = gj.Config(method="gacl", num_envs=num_slots)
     teacher = dataclasses.replace(cfg.teacher, normalize_returns=not legacy)
     curriculum = dataclasses.replace(cfg.curriculum, teacher_horizon=horizon, epsilon=epsilon,
                                      teacher_mask_grounded=not legacy)
-    return cfg.replace(teacher=teacher, curriculum=curriculum)
+    cfg = cfg.replace(teacher=teacher, curriculum=curriculum)
+    return cfg.override(overrides) if overrides else cfg
 
 
 SHARED_COMPETENCE = 0.35  # --students shared: the middle of the varied students' range
@@ -183,9 +187,14 @@ def main(argv=None) -> int:
                    help="a competence per slot (varied) or one for all (shared: the real env's case)")
     p.add_argument("--regret-noise", type=cli.non_negative_float, default=0.0,
                    help="std of the Gaussian noise on the regret the teacher sees")
+    p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                   help="override a config field of every setting, dotted (repeatable): --set teacher.num_minibatches=64")
     p.add_argument("--out", default=None, help="folder for teacher_check.json and teacher_check.png")
     args = p.parse_args(argv)
-    settings = [(f"H_T={h}", teacher_config(h, num_slots=args.slots)) for h in args.horizons]
+    from gacl_jax.config import parse_overrides
+
+    overrides = parse_overrides(args.set)
+    settings = [(f"H_T={h}", teacher_config(h, num_slots=args.slots, overrides=overrides)) for h in args.horizons]
     if args.legacy:
         settings.append(("legacy H_T=16", teacher_config(16, legacy=True, num_slots=args.slots)))
     rows, curves = {}, {}

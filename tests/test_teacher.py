@@ -435,10 +435,17 @@ def test_paper_teacher_critic_fits_and_policy_finds_the_high_regret_zone():
 
 
 def test_teacher_check_script_writes_its_table_and_figure(tmp_path, capsys):
-    scripts.load("teacher_check").main(["--horizons", "2", "--steps", "8", "--slots", "8", "--out", str(tmp_path)])
-    results = json.loads((tmp_path / "teacher_check.json").read_text())["results"]
+    check = scripts.load("teacher_check")
+    check.main(["--horizons", "2", "--steps", "8", "--slots", "8", "--set", "teacher.num_minibatches=2",
+                "--out", str(tmp_path)])
+    written = json.loads((tmp_path / "teacher_check.json").read_text())
+    results = written["results"]
     assert set(results) == {"H_T=2"} and results["H_T=2"]["updates"] == 4
+    assert written["args"]["set"] == ["teacher.num_minibatches=2"]
     assert (tmp_path / "teacher_check.png").stat().st_size > 0 and "H_T=2" in capsys.readouterr().out
+    assert check.teacher_config(2, num_slots=8, overrides={"teacher.num_minibatches": "2"}).teacher.num_minibatches == 2
+    with pytest.raises(SystemExit, match="teacher_check.py: ConfigError: .*teacher.no_such_field"):
+        check.main(["--steps", "2", "--slots", "8", "--set", "teacher.no_such_field=1"])
 
 
 def test_teacher_check_regret_noise_reaches_the_teacher_not_the_metrics():
