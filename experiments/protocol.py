@@ -125,7 +125,18 @@ class Investigation:
 # 4x the teacher's PPO updates (the protocol's 512 envs gave it 192 per seed, the paper's 5000
 # epochs 2500; its tasks passed the reference tasks' difficulty only late in the run).
 PAPER_ENVS = ("num_envs=128", "num_outer_steps=1536")
+# More teacher steps at the protocol's own budget: an update every outer step (H_T = 1), each of
+# 10 epochs x 64 minibatches (the paper's lr 1e-4 and 10 epochs kept). Against synthetic students
+# at nav's budget the teacher's tasks in the high-regret zone went 0.40 -> 0.85 (RESULTS.md,
+# session 19); the teacher's updates cost little beside the env steps.
+TEACHER_STEPS = ("curriculum.teacher_horizon=1", "teacher.num_minibatches=64")
 INVESTIGATIONS = (
+    Investigation("tsteps", "nav", "barn250", "gacl", TEACHER_STEPS,
+                  "with 32x the teacher's gradient steps (2x the updates, 16x the minibatches) at the same env "
+                  "steps, does GACL gain over Base RL?"),
+    Investigation("tsteps", "quadruped", "generated250", "gacl", TEACHER_STEPS,
+                  "with 32x the teacher's gradient steps, does the teacher reach the reference tasks' "
+                  "difficulty, and GACL close its gap to Base RL on level 1?"),
     Investigation("envs128", "nav", "barn250", "gacl", PAPER_ENVS,
                   "at the paper's 128 envs (4x the teacher's updates, the same student env steps), does the "
                   "teacher pass the reference tasks' difficulty sooner, and GACL gain over Base RL at 128 envs?"),
@@ -546,7 +557,7 @@ def plan(args) -> int:
         seeds = f" --seeds {job.seeds}" if job.seeds else ""
         print(f"{'done' if done else 'todo':6} python experiments/protocol.py run --env {job.env} --reference {job.reference} "
               f"--method {job.method} --time-limit 7{seeds} --base-seed {job.base_seed} {sets} --tag {job.tag}"
-              + ("" if done else f"   # device: PROTOCOL_SET=\"{' '.join(job.sets)}\" PROTOCOL_TAG={job.tag}"
+              + ("" if done else f"   # device: {device_call(job.env, job.method)}PROTOCOL_SET=\"{' '.join(job.sets)}\" PROTOCOL_TAG={job.tag}"
                  + (f" PROTOCOL_SEEDS={job.seeds}" if job.seeds else "") + f" bash benchmarks/protocol_call.sh {job.spec()}")
               + f"   ({job.question})")
     return 0

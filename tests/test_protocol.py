@@ -284,7 +284,7 @@ def test_each_investigation_changes_the_protocols_setting_of_a_run_it_has():
     from gacl_jax.config import parse_overrides
 
     protocol = scripts.load("protocol")
-    folders = {(job.tag, job.method, job.base_seed) for job in protocol.INVESTIGATIONS}  # each its own folder
+    folders = {(job.tag, job.env, job.reference, job.method, job.base_seed) for job in protocol.INVESTIGATIONS}
     assert len(folders) == len(protocol.INVESTIGATIONS)
     for job in protocol.INVESTIGATIONS:
         assert job.reference in protocol.REFERENCES[job.env] and job.method in protocol.MAIN + protocol.ABLATIONS
@@ -310,6 +310,8 @@ def test_investigations_are_planned_and_tabulated_beside_the_run_they_rerun(tmp_
             "--seeds 2 --base-seed 1 --set student.target_kl=0.05 --tag kl005   # device: "
             'PROTOCOL_SET="student.target_kl=0.05" PROTOCOL_TAG=kl005 PROTOCOL_SEEDS=2 '
             "bash benchmarks/protocol_call.sh nav/barn250/student/gacl/1   (" + job.question + ")") in plan
+    assert ('# device: PROTOCOL_MINUTES=8.3 PROTOCOL_SET="curriculum.teacher_horizon=1 teacher.num_minibatches=64" '
+            "PROTOCOL_TAG=tsteps bash benchmarks/protocol_call.sh quadruped/generated250/student/gacl") in plan
     _fake_run(protocol, tmp_path, "gacl", [0.94, 0.93], base_seed=1, tag="kl005")
     protocol.main(["--results", str(tmp_path), "plan"])
     assert "done   python experiments/protocol.py run --env nav --reference barn250 --method gacl --time-limit 7 " \
