@@ -138,22 +138,35 @@ def hlo_sources(hlo_text: str) -> dict[str, str]:
     return out
 
 
+def _ranked(ops: list[dict], key, top: int) -> list[tuple[str, int, float]]:
+    """(group, op count, summed microseconds) of the ops grouped by `key(op)`, the costliest
+    `top` first."""
+    totals: dict[str, list[float]] = collections.defaultdict(lambda: [0, 0.0])
+    for e in ops:
+        group = totals[key(e)]
+        group[0] += 1
+        group[1] += e["dur"]
+    return [(k, c, d) for k, (c, d) in sorted(totals.items(), key=lambda kv: -kv[1][1])[:top]]
+
+
 def by_source(events: list[dict], sources: dict[str, str], top: int = 12) -> list[dict]:
     """The device ops' time summed per source line (`hlo_sources`), the costliest first: an op
     is looked up by its `hlo_op` argument or its name (a GPU kernel is named after its fusion,
     '.' written '_'); ops of no known instruction sum under "(other)"."""
+    return _source_ranking([e for evs in device_ops(events).values() for e in evs], sources, top)
+
+
+def _source_ranking(ops: list[dict], sources: dict[str, str], top: int) -> list[dict]:
+    """`by_source` of the device ops themselves; shares of their summed time."""
     lookup = dict(sources)
     lookup.update({name.replace(".", "_"): where for name, where in sources.items()})
-    totals: dict[str, list[float]] = collections.defaultdict(lambda: [0, 0.0])
-    busy = 0.0
-    for evs in device_ops(events).values():
-        for e in evs:
-            where = lookup.get(e.get("args", {}).get("hlo_op", e["name"]), lookup.get(e["name"], "(other)"))
-            totals[where][0] += 1
-            totals[where][1] += e["dur"]
-            busy += e["dur"]
-    ranked = sorted(totals.items(), key=lambda kv: -kv[1][1])[:top]
-    return [{"source": k, "count": c, "s": d * 1e-6, "share": d / busy if busy else 0.0} for k, (c, d) in ranked]
+
+    def where(e: dict) -> str:
+        return lookup.get(e.get("args", {}).get("hlo_op", e["name"]), lookup.get(e["name"], "(other)"))
+
+    summed = sum(e["dur"] for e in ops)
+    return [{"source": k, "count": c, "s": d * 1e-6, "share": d / summed if summed else 0.0}
+            for k, c, d in _ranked(ops, where, top)]
 
 
 def summarise(events: list[dict], per: float = 1.0, top: int = 10, sources: dict[str, str] | None = None) -> dict:
@@ -165,20 +178,14 @@ def summarise(events: list[dict], per: float = 1.0, top: int = 10, sources: dict
     all_ops = [e for evs in ops.values() for e in evs]
     busy_us = sum(union_length([(e["ts"], e["ts"] + e["dur"]) for e in evs]) for evs in ops.values())
     span_us = max(e["ts"] + e["dur"] for e in all_ops) - min(e["ts"] for e in all_ops)
-    by_kind: dict[str, list[float]] = collections.defaultdict(lambda: [0, 0.0])
-    for e in all_ops:
-        k = by_kind[op_kind(e["name"])]
-        k[0] += 1
-        k[1] += e["dur"]
     syncs = sum(1 for e in all_ops if re.search(r"memcpy.?d(evice)?to?h|d2h", e["name"], re.IGNORECASE))
-    ranked = sorted(by_kind.items(), key=lambda kv: -kv[1][1])[:top]
     return {"devices": sorted(ops), "ops": len(all_ops), "ops_per_unit": len(all_ops) / per,
             "busy_s": busy_us * 1e-6, "span_s": span_us * 1e-6,
             "busy_share": busy_us / (span_us * len(ops)) if span_us > 0 else 0.0,
             "mean_op_us": busy_us / len(all_ops), "host_syncs": syncs, "host_syncs_per_unit": syncs / per,
             "top": [{"op": k, "count": c, "s": d * 1e-6, "share": d / busy_us if busy_us else 0.0}
-                    for k, (c, d) in ranked],
-            "top_sources": None if sources is None else by_source(events, sources, top)}
+                    for k, c, d in _ranked(all_ops, lambda e: op_kind(e["name"]), top)],
+            "top_sources": None if sources is None else _source_ranking(all_ops, sources, top)}
 
 
 def format_summary(s: dict, unit: str = "unit") -> str:
