@@ -541,8 +541,9 @@ def plan(args) -> int:
                    f"--method {method} --time-limit 7")
         spec = f"{env}/{reference}/{budget}/{method}"  # benchmarks/protocol_call.sh's run spec, for a device call
         if not runs:
-            print(f"todo   {command}   # device: {device_call(env, method)}bash benchmarks/protocol_call.sh {spec}"
-                  + ("   (twice in a row on one warm machine: its checkpoint stays there)" if device_call(env, method) else ""))
+            settings = device_call(env, method)
+            print(f"todo   {command}   # device: {settings}bash benchmarks/protocol_call.sh {spec}"
+                  + ("   (twice in a row on one warm machine: its checkpoint stays there)" if settings else ""))
         elif have < want:  # further seeds in a run of their own base seed
             more = runs[-1][0] + 1
             print(f"short  {command} --seeds {want - have} --base-seed {more}   ({have} of {want} seeds)"
