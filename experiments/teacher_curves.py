@@ -71,8 +71,10 @@ def figure(m: dict, path: pathlib.Path, title: str) -> None:
     twin.set_ylabel("|mean latent|", color="tab:red")
     viz.curve_panel(axes[1], {"critic": (steps[updated], m["teacher/explained_variance"][:, updated])},
                     "explained variance (at updates)")
-    viz.curve_panel(axes[2], {"teacher tasks": (steps, m["difficulty_teacher"]),
-                              "reference tasks (grounded)": (steps, m["difficulty_grounded"])}, "difficulty", window)
+    difficulty = {"teacher tasks": (steps, m["difficulty_teacher"])}
+    if np.isfinite(m["difficulty_grounded"]).any():  # NaN throughout where nothing is grounded (CLUTR)
+        difficulty["reference tasks (grounded)"] = (steps, m["difficulty_grounded"])
+    viz.curve_panel(axes[2], difficulty, "difficulty", window)
     viz.curve_panel(axes[3], {"student": (steps, m["student_return_norm"])}, "normalised return", window)
     for ax in axes:
         ax.set_xlabel("outer step")
@@ -115,6 +117,10 @@ def _load(run: pathlib.Path) -> dict:
     if missing:
         raise SystemExit(f"error: {run} has no {', '.join(missing)} in its metrics: not a run of a method with a "
                          "teacher (or one from before these metrics existed)")
+    if "grounded_share" in m:  # runs from before the split's NaN for "no such task" logged 0 there
+        share = m["grounded_share"]
+        m["difficulty_grounded"] = np.where(share > 0, m["difficulty_grounded"], np.nan)
+        m["difficulty_teacher"] = np.where(share < 1, m["difficulty_teacher"], np.nan)
     return m
 
 

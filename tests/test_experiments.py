@@ -534,6 +534,7 @@ def test_teacher_curves_compares_the_committed_barn50_teacher_runs(tmp_path, cap
     assert set(s) == {"gacl", "clutr", "gacl_no_grounding"}
     assert s["clutr"]["difficulty_teacher@first"] > 2 * s["gacl"]["difficulty_teacher@first"]
     assert s["gacl_no_grounding"]["difficulty_teacher@last"] > s["gacl"]["difficulty_teacher@last"]
+    assert np.isnan(s["clutr"]["difficulty_grounded@first"]) and s["gacl"]["difficulty_grounded@first"] > 0  # none grounded
     printed = capsys.readouterr().out
     assert " ".join(printed.split()).startswith("gacl clutr gacl_no_grounding teacher/policy_entropy@first") \
         and out.stat().st_size > 10_000

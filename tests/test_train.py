@@ -15,7 +15,8 @@ from gacl_jax.config import METHODS
 
 # Metrics that are NaN by design when a step has no slot of that kind (e.g. no grounded slot).
 # (decode shares: when every slot replays a PLR buffer level, nothing was decoded.)
-MAY_BE_NAN = ("student_return_norm_teacher", "student_return_norm_grounded", "decode_repaired", "decode_replaced")
+MAY_BE_NAN = ("student_return_norm_teacher", "student_return_norm_grounded", "difficulty_teacher", "difficulty_grounded",
+              "decode_repaired", "decode_replaced")
 SEEDS = 2
 
 

@@ -15,13 +15,18 @@ import numpy as np  # noqa: E402
 
 
 def smooth(y: np.ndarray, window: int) -> np.ndarray:
-    """Trailing moving average over `window` points (shorter at the start)."""
+    """Trailing moving average over `window` points (shorter at the start), of the finite ones
+    among them: a NaN (a metric's "no such slot this step") is left out rather than spread over
+    the rest of the curve; NaN where the window holds no finite point."""
     y = np.asarray(y, float)
     if window <= 1 or y.size == 0:
         return y
-    c = np.cumsum(np.insert(y, 0, 0.0))
-    n = np.minimum(np.arange(1, y.size + 1), window)
-    return (c[1:] - c[np.maximum(np.arange(1, y.size + 1) - window, 0)]) / n
+    finite = np.isfinite(y)
+    total = np.cumsum(np.insert(np.where(finite, y, 0.0), 0, 0.0))
+    count = np.cumsum(np.insert(finite, 0, False))
+    start = np.maximum(np.arange(1, y.size + 1) - window, 0)
+    n = count[1:] - count[start]
+    return np.where(n > 0, (total[1:] - total[start]) / np.maximum(n, 1), np.nan)
 
 
 def curve_panel(ax, curves: Mapping[str, tuple[np.ndarray, np.ndarray]], ylabel: str, window: int = 1) -> None:

@@ -26,6 +26,7 @@ import jax
 import jax.numpy as jnp
 
 from gacl_jax import validation as v
+from gacl_jax.jaxutil import masked_mean
 
 REFERENCE_SEED = 20250101  # the generated default reference set T_real
 HELD_OUT_SEED = 777_000_777  # evaluation tasks: a reserved seed, never used for training
@@ -183,16 +184,13 @@ class Domain:
     codec: TaskCodec | None = None
 
     def difficulty_metrics(self, tasks: Any, grounded: jax.Array) -> dict:
-        """Mean difficulty of the tasks that ran, overall and split into teacher and grounded."""
+        """Mean difficulty of the tasks that ran, overall and split into teacher and grounded; NaN
+        for a split with no task this step (CLUTR grounds none, Base RL writes none), as for the
+        other per-kind metrics, not a 0 that reads as the easiest tasks."""
         d = self.difficulty(tasks)
         ok = jnp.isfinite(d)
-        g = grounded & ok
-        t = (~grounded) & ok
-
-        def mean(mask):
-            return jnp.sum(jnp.where(mask, d, 0.0)) / jnp.maximum(jnp.sum(mask), 1)
-
-        return {"difficulty": mean(ok), "difficulty_grounded": mean(g), "difficulty_teacher": mean(t)}
+        return {"difficulty": masked_mean(d, ok), "difficulty_grounded": masked_mean(d, grounded & ok),
+                "difficulty_teacher": masked_mean(d, ~grounded & ok)}
 
     def direct_writer(self) -> tuple[int, Callable]:
         """PAIRED's task writer: `TaskCodec.direct_writer` over this domain's reference set."""
