@@ -32,7 +32,8 @@ T = 256 x 191 outer steps = 50.1 M. Seeds are vmapped in one program. Paper hype
 otherwise (the `paper` preset).
 
 `run` trains (or resumes) one run under --results/<env>/<reference>/<budget>/<method>/, and once
-it is finished evaluates it on every test set (`evaluation.json`) and keeps the students of
+it is finished evaluates it on every test set (`evaluation.json`; a set at a time, each saved as
+it is done, so that a call cut off in the evaluation resumes there) and keeps the students of
 seeds 0-2 in `kept/` (`gacl_jax.experiment.export_policy`: config.json and policy.npz, which
 `gj.load_policy` and experiments/evaluate.py read; the rows of Tables I and II, `keeps_students`).
 A run short of seeds gets more in a run of its own, `--base-seed K` (K > 0: keys split from PRNG
@@ -87,6 +88,8 @@ SMOKE_TEST_TASKS = 8  # --smoke: a check of the pipeline in minutes on a CPU, no
 LEVELS = (0.0, 0.5, 0.75, 1.0)
 MAIN_TEST = {"nav": "generated", "quadruped": "level 1"}  # the test set whose per-seed scores tables lists
 POLICY_SEEDS = (0, 1, 2)
+EVALUATION_FILE = "evaluation.json"  # a finished run's evaluation on every test set (evaluate_test_sets)
+PARTIAL_EVALUATION_FILE = "evaluation.partial.json"  # the test sets evaluated so far, while evaluating
 KEPT_DIR = "kept"  # the run's kept students (experiment.export_policy), to commit under benchmarks/data/policies
 
 
@@ -163,12 +166,12 @@ def run_folder(results: pathlib.Path, env: str, reference: str, budget: str, met
 def evaluated_runs(results: pathlib.Path, env: str, reference: str, budget: str, method: str) -> list:
     """[(base_seed, evaluation record)] of the method's evaluated runs, base seed 0 first."""
     main = run_folder(results, env, reference, budget, method)
-    found = {0: main} if (main / "evaluation.json").is_file() else {}
+    found = {0: main} if (main / EVALUATION_FILE).is_file() else {}
     for folder in main.parent.glob(f"{method}{EXTRA_SEEDS}*"):
         suffix = folder.name[len(method) + len(EXTRA_SEEDS):]
-        if suffix.isdigit() and (folder / "evaluation.json").is_file():
+        if suffix.isdigit() and (folder / EVALUATION_FILE).is_file():
             found[int(suffix)] = folder
-    return [(k, json.loads((found[k] / "evaluation.json").read_text())) for k in sorted(found)]
+    return [(k, json.loads((found[k] / EVALUATION_FILE).read_text())) for k in sorted(found)]
 
 
 def pooled_reports(records: list) -> dict:
@@ -313,17 +316,11 @@ def run(args) -> int:
         print(f"stopped at outer step {result['steps']} of {cfg.num_outer_steps}: run the same command again")
         return 0
     cfg, agents = experiment.load_agents(folder)
-    record = {"tasks": {}, "reports": {}}
     num_test = args.test_tasks or (SMOKE_TEST_TASKS if args.smoke else NUM_TEST)
-    for name, tasks in test_sets(cfg, args.reference, pathlib.Path(args.maps), num_test).items():
-        report = evaluation.evaluate_student(cfg, agents, jax.random.PRNGKey(1), seed_axis=True, tasks=tasks)
-        record["tasks"][name] = report["num_tasks"]
-        record["reports"][name] = {k: v for k, v in report.items() if k != "per_seed"} | {
-            "per_seed": {k: np.asarray(v).tolist() for k, v in report["per_seed"].items()}}
-        print(f"{name:>12} ({report['num_tasks']} tasks): success {report['mean']['success']:.3f} "
-              f"+- {report['std']['success']:.3f}", flush=True)
-    (folder / "evaluation.json").write_text(json.dumps(record, indent=2))
-    print(f"evaluation in {folder / 'evaluation.json'}")
+    sets = test_sets(cfg, args.reference, pathlib.Path(args.maps), num_test)
+    evaluate_test_sets(folder, sets, lambda tasks: evaluation.evaluate_student(
+        cfg, agents, jax.random.PRNGKey(1), seed_axis=True, tasks=tasks))
+    print(f"evaluation in {folder / EVALUATION_FILE}")
     if keeps_students(args.budget, args.method, args.base_seed, args.tag):
         kept = experiment.export_policy(folder, folder / KEPT_DIR, seeds=[s for s in POLICY_SEEDS if s < seeds])
         print(f"students of seeds {list(POLICY_SEEDS)[:seeds]} kept in {kept}")
@@ -418,7 +415,7 @@ def tables(args) -> int:
                         if budget == "total" and method in WITH_ANTAGONIST:
                             continue  # the same run as at equal student steps
                         folder = run_folder(results, env, reference, budget, method)
-                        if not (folder / "evaluation.json").is_file():
+                        if not (folder / EVALUATION_FILE).is_file():
                             continue  # the row's steps are read from base seed 0's run
                         runs = [(record, read_metrics(find_metrics(run_folder(results, env, reference, budget, method, k))))
                                 for k, record in evaluated_runs(results, env, reference, budget, method)]
@@ -470,10 +467,10 @@ def investigation_lines(results: pathlib.Path) -> list[str]:
     for job in INVESTIGATIONS:
         folder = run_folder(results, job.env, job.reference, "student", job.method, job.base_seed, job.tag)
         original = run_folder(results, job.env, job.reference, "student", job.method, job.base_seed)
-        if not (folder / "evaluation.json").is_file():
+        if not (folder / EVALUATION_FILE).is_file():
             continue
-        record = json.loads((folder / "evaluation.json").read_text())
-        before = json.loads((original / "evaluation.json").read_text()) if (original / "evaluation.json").is_file() else None
+        record = json.loads((folder / EVALUATION_FILE).read_text())
+        before = json.loads((original / EVALUATION_FILE).read_text()) if (original / EVALUATION_FILE).is_file() else None
         lines += [f"- **{job.tag}** ({', '.join(job.sets)}; {job.env}, {job.reference}, {job.method}, base seed "
                   f"{job.base_seed}): {job.question}"]
         for name, r in record["reports"].items():
@@ -493,7 +490,7 @@ def investigation_lines(results: pathlib.Path) -> list[str]:
                              if name in versus))
     for tag in dict.fromkeys(job.tag for job in INVESTIGATIONS):  # gacl and base under one tag: their difference
         files = {job.method: run_folder(results, job.env, job.reference, "student", job.method, job.base_seed, tag)
-                 / "evaluation.json" for job in INVESTIGATIONS if job.tag == tag and job.method in ("gacl", "base")}
+                 / EVALUATION_FILE for job in INVESTIGATIONS if job.tag == tag and job.method in ("gacl", "base")}
         if len(files) == 2 and all(f.is_file() for f in files.values()):
             reports = {m: json.loads(f.read_text())["reports"] for m, f in files.items()}
             lines.append(f"- **{tag}**, gacl - base in points [95 % interval]: " + ", ".join(
@@ -522,6 +519,37 @@ def per_seed_summary(runs: list, test_set: str) -> str:
     return ", ".join(parts)
 
 
+def evaluate_test_sets(folder: pathlib.Path, sets: dict, evaluate) -> dict:
+    """The finished run's evaluation record {"tasks": {name: n}, "reports": {name: report}} over
+    `sets` ({name: tasks [n]}), `evaluate(tasks)` giving each set's report (evaluation.report's,
+    with per_seed); written to folder/EVALUATION_FILE. Each set's report is saved to
+    PARTIAL_EVALUATION_FILE as soon as it is made (atomically, as the record is), so that a call
+    cut off mid-evaluation (a device call's time limit) resumes at the next set instead of
+    evaluating all again; a saved set of another size (--test-tasks) is evaluated again. The
+    partial file is removed once the record is written."""
+    from gacl_jax import checkpoint
+
+    partial_path = folder / PARTIAL_EVALUATION_FILE
+    record = json.loads(partial_path.read_text()) if partial_path.is_file() else {"tasks": {}, "reports": {}}
+    for name, tasks in sets.items():
+        size = int(jax.tree.leaves(tasks)[0].shape[0])
+        if record["tasks"].get(name) == size:
+            report, source = record["reports"][name], " (saved by an earlier call)"
+        else:
+            report, source = evaluate(tasks), ""
+            report = {k: v for k, v in report.items() if k != "per_seed"} | {
+                "per_seed": {k: np.asarray(v).tolist() for k, v in report["per_seed"].items()}}
+            record["tasks"][name], record["reports"][name] = report["num_tasks"], report
+            checkpoint.write_atomic(partial_path, json.dumps(record, indent=2).encode())
+        print(f"{name:>12} ({report['num_tasks']} tasks): success {report['mean']['success']:.3f} "
+              f"+- {report['std']['success']:.3f}{source}", flush=True)
+    record = {"tasks": {name: record["tasks"][name] for name in sets},
+              "reports": {name: record["reports"][name] for name in sets}}
+    checkpoint.write_atomic(folder / EVALUATION_FILE, json.dumps(record, indent=2).encode())
+    partial_path.unlink(missing_ok=True)
+    return record
+
+
 def planned_runs() -> list[tuple[str, str, str, str]]:
     """Every run of the protocol, (env, reference, budget, method), in the order to take them
     (most informative first)."""
@@ -539,7 +567,9 @@ def device_call(env: str, method: str) -> str:
     """The settings of a run's device calls: a quadruped run with an antagonist (about 11 minutes
     of training on an H100, and a checkpoint too large to come back) takes two calls of 8.3
     minutes each on one warm machine, not three of the default 6.5 (session 19: its first call's
-    VAE pretraining and each call's compile cost about 100 and 40 s)."""
+    VAE pretraining and each call's compile cost about 100 and 40 s), and a third, short one
+    where the second's time ran out in the evaluation (session 21's CLUTR: its four test sets
+    take about 3 minutes, compile included), which resumes at the first test set not saved."""
     return "PROTOCOL_MINUTES=8.3 " if env == "quadruped" and method in WITH_ANTAGONIST else ""
 
 
@@ -555,7 +585,8 @@ def plan(args) -> int:
         if not runs:
             settings = device_call(env, method)
             print(f"todo   {command}   # device: {settings}bash benchmarks/protocol_call.sh {spec}"
-                  + ("   (twice in a row on one warm machine: its checkpoint stays there)" if settings else ""))
+                  + ("   (twice in a row on one warm machine: its checkpoint stays there; a third time"
+                      " where the second call's time ran out in the evaluation)" if settings else ""))
         elif have < want:  # further seeds in a run of their own base seed
             more = runs[-1][0] + 1
             print(f"short  {command} --seeds {want - have} --base-seed {more}   ({have} of {want} seeds)"
@@ -565,7 +596,7 @@ def plan(args) -> int:
     print("investigations (folders of their own, beside the tables' rows):")
     for job in INVESTIGATIONS:
         done = (run_folder(results, job.env, job.reference, "student", job.method, job.base_seed, job.tag)
-                / "evaluation.json").is_file()
+                / EVALUATION_FILE).is_file()
         sets = " ".join(f"--set {item}" for item in job.sets)
         seeds = f" --seeds {job.seeds}" if job.seeds else ""
         print(f"{'done' if done else 'todo':6} python experiments/protocol.py run --env {job.env} --reference {job.reference} "

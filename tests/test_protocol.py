@@ -360,3 +360,36 @@ def test_a_script_piped_into_a_reader_that_stops_early_ends_quietly(tmp_path):
     done = subprocess.run(f"'{sys.executable}' '{script}' plan | true", shell=True, capture_output=True, text=True,
                           timeout=120, env={**__import__("os").environ, "JAX_PLATFORMS": "cpu"})
     assert "Traceback" not in done.stderr and "BrokenPipe" not in done.stderr, done.stderr
+
+
+def test_an_evaluation_cut_off_resumes_at_the_first_test_set_not_saved(tmp_path):
+    """A call whose time runs out mid-evaluation (the quadruped's second device call, session 21)
+    keeps the sets it finished: the next call evaluates only the rest, a set saved at another size
+    again, and writes the same record as an evaluation that ran through; no partial file is left."""
+    protocol = scripts.load("protocol")
+    sets = {name: np.zeros((n, 2)) for name, n in (("a", 3), ("b", 4), ("c", 5))}
+    evaluated = []
+
+    def evaluate(tasks, cut_at=None):
+        n = len(tasks)
+        if n == cut_at:
+            raise TimeoutError("the call's time limit")
+        evaluated.append(n)
+        return {"num_tasks": n, "mean": {"success": n / 10}, "std": {"success": 0.0},
+                "per_seed": {"success": np.full(2, n / 10)}}
+
+    through, folder = tmp_path / "through", tmp_path / "cut"
+    through.mkdir(), folder.mkdir()
+    whole = protocol.evaluate_test_sets(through, sets, evaluate)
+    assert evaluated == [3, 4, 5] and not (through / protocol.PARTIAL_EVALUATION_FILE).exists()
+    evaluated.clear()
+    with pytest.raises(TimeoutError):
+        protocol.evaluate_test_sets(folder, sets, lambda t: evaluate(t, cut_at=5))
+    assert evaluated == [3, 4] and not (folder / protocol.EVALUATION_FILE).exists()
+    evaluated.clear()
+    resumed = protocol.evaluate_test_sets(folder, sets | {"b": np.zeros((6, 2))}, evaluate)
+    assert evaluated == [6, 5]  # "a" came from the saved part; "b" was saved at 4 tasks, not 6
+    assert resumed["tasks"] == {"a": 3, "b": 6, "c": 5}
+    assert json.loads((folder / protocol.EVALUATION_FILE).read_text()) == resumed
+    assert not (folder / protocol.PARTIAL_EVALUATION_FILE).exists()
+    assert resumed["reports"]["a"] == whole["reports"]["a"] == json.loads(json.dumps(whole["reports"]["a"]))
