@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # Device calls of experiments/protocol.py: train (or resume) one or more runs, one after another,
-# each for at most PROTOCOL_MINUTES of training, evaluate each once finished, and bring back one
-# archive per run. Run from the repo root with the wheels in .whl and the real BARN maps in .barn
+# each for at most PROTOCOL_MINUTES of training, evaluate each once finished (an evaluation the stage's
+# limit cut off resumes at its first test set not saved), and bring back one archive per run.
+# Run from the repo root with the wheels in .whl and the real BARN maps in .barn
 # (cp ../shared/data/barn/barn_train.npz .barn/; both git-ignored, both carried):
 #   bash benchmarks/protocol_call.sh nav/barn250/student/clutr [nav/barn50/student/base ...]
 #   PROTOCOL_SEEDS=2 bash benchmarks/protocol_call.sh nav/barn250/student/gacl/1   # 2 further seeds, base seed 1
