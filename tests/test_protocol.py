@@ -393,3 +393,31 @@ def test_an_evaluation_cut_off_resumes_at_the_first_test_set_not_saved(tmp_path)
     assert json.loads((folder / protocol.EVALUATION_FILE).read_text()) == resumed
     assert not (folder / protocol.PARTIAL_EVALUATION_FILE).exists()
     assert resumed["reports"]["a"] == whole["reports"]["a"] == json.loads(json.dumps(whole["reports"]["a"]))
+
+
+def test_difficulty_places_each_test_set_and_t_real_on_the_difficulty_axis(tmp_path, barn_npz, capsys, monkeypatch):
+    """`protocol.py difficulty`: one row per test set and one for T_real (barn50's 50 maps), each
+    the count, mean and percentiles of the domain's difficulty over its own tasks; the same table
+    goes to --out; a reference the env lacks is named. (Test sets of real maps stand in for the
+    generated ones, whose generator takes long to compile on a CPU; tests above check those.)"""
+    from gacl_jax import domains
+    from gacl_jax.tasks.reference import load_reference
+
+    protocol = scripts.load("protocol")
+    real = load_reference(barn_npz)
+    fake = {"first": jax.tree.map(lambda x: x[:5], real), "last": jax.tree.map(lambda x: x[-5:], real)}
+    monkeypatch.setattr(protocol, "test_sets", lambda cfg, reference, maps, num_tasks: fake)
+    out = tmp_path / "difficulty.md"
+    assert protocol.main(["difficulty", "--reference", "barn50", "--tasks", "5", "--maps", str(barn_npz),
+                          "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert out.read_text() == printed
+    rows = {line.split(" | ")[0].strip("| "): [float(c.strip(" |")) for c in line.split(" | ")[1:]]
+            for line in printed.splitlines() if line.startswith("| ") and not line.startswith(("| set", "| ---"))}
+    assert {name: int(cells[0]) for name, cells in rows.items()} == {"T_real (barn50)": 50, "first": 5, "last": 5}
+    domain = domains.make(protocol.config("nav", "base", "student"), real)
+    for name, tasks in fake.items():
+        d = np.asarray(domain.difficulty(tasks))
+        np.testing.assert_allclose(rows[name][1:], [d.mean(), *np.percentile(d, [10, 50, 90])], atol=5e-4)
+    with pytest.raises(SystemExit, match="--reference: the quadruped has only 'generated250'"):
+        protocol.main(["difficulty", "--env", "quadruped", "--reference", "barn50"])
