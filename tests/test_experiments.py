@@ -576,3 +576,24 @@ def test_evaluate_maps_refuses_an_unsolvable_map_unless_told_to_drop_it(tmp_path
         assert evaluate.main(["--env", "nav", "--controllers", "--maps", str(maps), "--drop-unsolvable",
                               "--json", str(tmp_path / "e.json")]) == 0
     assert json.loads((tmp_path / "e.json").read_text())["num_tasks"] == [1]
+
+
+def test_kl_spikes_counts_the_updates_past_the_threshold_and_the_falls_after_them(tmp_path, capsys):
+    """Two seeds written step-major, as a run writes them: seed 0 spikes at step 2 and falls 0.5,
+    then recovers; seed 1 spikes at step 4, falls 0.3 for good, and spikes again at its last step
+    (no step after it to fall in). A run without the student's approx_kl is named."""
+    kl = [[0.01, 0.2, 0.01, 0.01, 0.01], [0.01, 0.01, 0.01, 0.1, 0.3]]
+    success = [[0.8, 0.8, 0.3, 0.5, 0.9], [0.5, 0.6, 0.7, 0.7, 0.4]]
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "metrics.csv").write_text("step,seed,student/approx_kl,student/success\n" + "".join(
+        f"{t + 1},{s},{kl[s][t]},{success[s][t]}\n" for t in range(5) for s in range(2)))
+    kl_spikes = scripts.load("kl_spikes")
+    assert kl_spikes.main([str(run), "--json", str(tmp_path / "s.json")]) == 0
+    counts = json.loads((tmp_path / "s.json").read_text())[str(run)]
+    assert counts == {"updates": 10, "spikes": 3, "drops": 2, "unrecovered": 1, "largest_fall": pytest.approx(0.5)}
+    assert str(run) in capsys.readouterr().out
+    assert kl_spikes.spikes(experiment.read_metrics(run / "metrics.csv"), 0.25, 3, 0.2)["spikes"] == 1
+    (run / "metrics.csv").write_text("step,seed,student/success\n1,0,0.5\n")
+    with pytest.raises(SystemExit, match="no student/approx_kl"):
+        kl_spikes.main([str(run)])
