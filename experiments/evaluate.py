@@ -6,6 +6,7 @@ same held-out tasks, with the paper's metrics per seed and over seeds.
     python experiments/evaluate.py runs/quad-base-1 --tasks 200 --level 0 --level 0.5 --level 1
     python experiments/evaluate.py runs/ --tasks 1000 --html eval.html
     python experiments/evaluate.py runs/nav-gacl-1 runs/nav-base-1 --by-difficulty 5 --plot by_difficulty.png
+    python experiments/evaluate.py benchmarks/data/policies/nav-barn250-student-gacl --sampled   # mean vs sampled actions
 
 Each positional argument is a run folder (it holds config.json) or a folder of run folders. The
 tasks: `--tasks N` held-out tasks of the deployment generator (reserved seed, disjoint from
@@ -15,7 +16,9 @@ level L in [0, 1] (0 = flat and open, 0.5 = the middle, 1 = the hardest), one ta
 instead of levels drawn from U(0, 1). Prints a markdown table per metric set: mean +- std over
 seeds, the 95 % bootstrap interval of the mean and the interquartile mean; `--json` writes every
 number, `--csv` one row per run and seed, `--html` the tables as one page (gacl_jax.report).
-`--by-difficulty K` also ranks the tasks by the domain's difficulty (D_nav for navigation) and
+`--sampled` adds a row per run whose students sample their Gaussian policies, as in training, beside
+the default rows, which act with the policy's mean: a large gap shows a policy whose mean has
+drifted from what its noisy actions do. `--by-difficulty K` also ranks the tasks by the domain's difficulty (D_nav for navigation) and
 reports success in K groups of equal size, easiest first (`evaluation.by_difficulty`): where
 along the difficulty axis one policy gains on another; `--plot FILE.png` draws it.
 """
@@ -121,6 +124,9 @@ def main(argv=None) -> int:
     p.add_argument("--level", type=float, action="append", default=None,
                    help="quadruped: evaluate at this terrain difficulty level in [0, 1] (repeatable)")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--sampled", action="store_true",
+                   help="also evaluate each run with its students sampling their policies, as in training "
+                        "(the default acts with the policy's mean)")
     p.add_argument("--json", default=None)
     p.add_argument("--csv", default=None)
     p.add_argument("--html", default=None, help="write the tables as one self-contained HTML page")
@@ -181,8 +187,11 @@ def main(argv=None) -> int:
         per_task = args.by_difficulty is not None
         block = {}
         for name, (cfg, agents) in loaded.items():
-            block[name + suffix] = ev.evaluate_student(cfg, agents, key, seed_axis=True, tasks=tasks, per_task=per_task)
-            print(f"  {name + suffix}: success {block[name + suffix]['mean']['success']:.3f}", flush=True)
+            for deterministic in (True, False) if args.sampled else (True,):
+                row = name + ("" if deterministic else " (sampled)") + suffix
+                block[row] = ev.evaluate_student(cfg, agents, key, seed_axis=True, tasks=tasks, per_task=per_task,
+                                                 deterministic=deterministic)
+                print(f"  {row}: success {block[row]['mean']['success']:.3f}", flush=True)
         if args.controllers:
             if not domains.get(env_name).controllers:
                 raise SystemExit("--controllers: navigation only")

@@ -11,7 +11,7 @@ import toy_domain
 from toy_env import PointTask
 
 import gacl_jax as gj
-from gacl_jax import domains, experiment
+from gacl_jax import domains, evaluation, experiment
 from gacl_jax.tasks import vae
 
 
@@ -49,13 +49,38 @@ def test_a_registered_domain_is_evaluated_by_the_evaluate_script(tmp_path, capsy
     run = tmp_path / "toy-base"
     experiment.run(cfg, run, chunk=2, progress=False, tensorboard=False)
     report = tmp_path / "eval.json"
-    assert scripts.load("evaluate").main([str(run), "--tasks", "6", "--json", str(report)]) == 0
+    assert scripts.load("evaluate").main([str(run), "--tasks", "6", "--sampled", "--json", str(report)]) == 0
     record = json.loads(report.read_text())
     assert record["env"] == "toy" and record["num_tasks"] == [6]
-    means = record["results"][str(run)]["mean"]
-    assert set(toy_domain.SPEC.metrics) <= set(means) and 0.0 <= means["success"] <= 1.0
+    assert set(record["results"]) == {str(run), f"{run} (sampled)"}  # --sampled: a row of its own
+    for row in record["results"].values():
+        assert set(toy_domain.SPEC.metrics) <= set(row["mean"]) and 0.0 <= row["mean"]["success"] <= 1.0
     table = capsys.readouterr().out
     assert "| policy | seeds | success | return |" in table  # the domain's metrics are the columns
+
+
+def test_sampled_evaluation_is_reproducible_and_tends_to_the_mean_as_the_noise_vanishes():
+    """evaluate_student(deterministic=False) samples the student's Gaussian with each step's key:
+    the same key gives the same episodes, another key other ones, and a policy whose std is ~0
+    acts as with its mean (the deterministic default)."""
+    cfg = toy_config("base")
+    student = jax.jit(gj.make_train(cfg))(jax.random.key(0)).state.student
+    tasks = evaluation.held_out_tasks(cfg, 8)
+
+    def returns(agent_state, key, deterministic):
+        report = evaluation.evaluate_student(cfg, agent_state, key, seed_axis=False, tasks=tasks, per_task=True,
+                                             deterministic=deterministic)
+        return np.asarray(report["per_task"]["return"])
+
+    key, other = jax.random.PRNGKey(0), jax.random.PRNGKey(1)
+    sampled = returns(student, key, False)
+    np.testing.assert_array_equal(sampled, returns(student, key, False))
+    assert not np.allclose(sampled, returns(student, other, False))
+    assert not np.allclose(sampled, returns(student, key, True))
+    params = student.params
+    still = student.replace(params={**params, "params": {**params["params"],
+                                                          "log_std": params["params"]["log_std"] - 30.0}})
+    np.testing.assert_allclose(returns(still, key, False), returns(student, key, True), rtol=1e-6)
 
 
 def test_registration_errors_name_the_problem():

@@ -132,19 +132,23 @@ def _summarise(m: dict) -> dict:
 
 
 def evaluate(cfg: Config, state: Any, key: jax.Array, tasks: Any = None, num_tasks: int = DEFAULT_NUM_TASKS,
-             reference: Any = None) -> dict:
+             reference: Any = None, deterministic: bool = True) -> dict:
     """The paper's metrics of the student in `state` (a TrainState, with or without a leading
-    seed axis) on `tasks` (default: `held_out_tasks`).
+    seed axis) on `tasks` (default: `held_out_tasks`). The student acts with its policy's mean
+    (`deterministic`, the default) or, with deterministic=False, samples its Gaussian as in
+    training (each step's key split from `key`): a gap between the two shows a policy whose
+    mean has drifted from what its noisy actions do.
 
     Returns `report(per_seed)`: {'per_seed': {metric: [seeds]}, 'mean', 'std', 'iqm', 'ci95'
     (each {metric: ...}), 'num_tasks'}.
     """
     return evaluate_student(cfg, state.student, key, seed_axis=np.ndim(state.step) == 1, tasks=tasks,
-                            num_tasks=num_tasks, reference=reference)
+                            num_tasks=num_tasks, reference=reference, deterministic=deterministic)
 
 
 def evaluate_student(cfg: Config, student: Any, key: jax.Array, seed_axis: bool, tasks: Any = None,
-                     num_tasks: int = DEFAULT_NUM_TASKS, reference: Any = None, per_task: bool = False) -> dict:
+                     num_tasks: int = DEFAULT_NUM_TASKS, reference: Any = None, per_task: bool = False,
+                     deterministic: bool = True) -> dict:
     """`evaluate` for the student's agent state alone (`seed_axis`: it has a leading seed axis),
     as `experiment.load_agents` returns it from a run folder. per_task: the report also holds
     'per_task', {metric: float [seeds, n]}, each task's episode metrics (`by_difficulty`)."""
@@ -159,16 +163,16 @@ def evaluate_student(cfg: Config, student: Any, key: jax.Array, seed_axis: bool,
 
     def one_seed(agent_state, k):
         if network.is_recurrent:
-            def act_fn(states, hidden, _):
-                action, _, _, hidden = ppo.act(cfg.student, network, agent_state, states.obs, k, deterministic=True,
-                                               hidden=hidden)
+            def act_fn(states, hidden, step_key):
+                action, _, _, hidden = ppo.act(cfg.student, network, agent_state, states.obs, step_key,
+                                               deterministic=deterministic, hidden=hidden)
                 return action, hidden
 
             n = jax.tree.leaves(tasks)[0].shape[0]
             return run_episodes(env, act_fn, tasks, k, episode_length, network.zero_hidden((n,)))
 
-        def act_fn(states, _):
-            return ppo.act(cfg.student, network, agent_state, states.obs, k, deterministic=True)[0]
+        def act_fn(states, step_key):
+            return ppo.act(cfg.student, network, agent_state, states.obs, step_key, deterministic=deterministic)[0]
 
         return run_episodes(env, act_fn, tasks, k, episode_length)
 
