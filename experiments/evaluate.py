@@ -217,13 +217,10 @@ def main(argv=None) -> int:
         images = [Image("success per difficulty group", pathlib.Path(args.plot))] if args.plot else []
         write_html(args.html, f"Evaluation: {env_name}", [("Results", tables + images)])
     if args.json:
-        def plain(r):
-            return {**r, "per_seed": {m: np.asarray(v).tolist() for m, v in r["per_seed"].items()}}
-
         pathlib.Path(args.json).write_text(json.dumps(
             {"env": env_name, "tasks": [source for source, _, _ in blocks], "num_tasks": [n for _, n, _ in blocks],
-             "results": {k: plain(r) for k, r in results.items()},
-             **({"by_difficulty": [{"tasks": caption, "groups": {name: [{**g, "report": plain(g["report"])} for g in gs]
+             "results": {k: ev.json_report(r) for k, r in results.items()},
+             **({"by_difficulty": [{"tasks": caption, "groups": {name: [{**g, "report": ev.json_report(g["report"])} for g in gs]
                                                                 for name, gs in groups.items()}}
                                    for caption, groups in grouped]} if grouped else {})}, indent=2))
     if args.csv:

@@ -531,7 +531,7 @@ def evaluate_test_sets(folder: pathlib.Path, sets: dict, evaluate) -> dict:
     cut off mid-evaluation (a device call's time limit) resumes at the next set instead of
     evaluating all again; a saved set of another size (--test-tasks) is evaluated again. The
     partial file is removed once the record is written."""
-    from gacl_jax import checkpoint
+    from gacl_jax import checkpoint, evaluation
 
     partial_path = folder / PARTIAL_EVALUATION_FILE
     record = json.loads(partial_path.read_text()) if partial_path.is_file() else {"tasks": {}, "reports": {}}
@@ -540,9 +540,7 @@ def evaluate_test_sets(folder: pathlib.Path, sets: dict, evaluate) -> dict:
         if record["tasks"].get(name) == size:
             report, source = record["reports"][name], " (saved by an earlier call)"
         else:
-            report, source = evaluate(tasks), ""
-            report = {k: v for k, v in report.items() if k != "per_seed"} | {
-                "per_seed": {k: np.asarray(v).tolist() for k, v in report["per_seed"].items()}}
+            report, source = evaluation.json_report(evaluate(tasks)), ""
             record["tasks"][name], record["reports"][name] = report["num_tasks"], report
             checkpoint.write_atomic(partial_path, json.dumps(record, indent=2).encode())
         print(f"{name:>12} ({report['num_tasks']} tasks): success {report['mean']['success']:.3f} "

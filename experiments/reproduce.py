@@ -86,7 +86,7 @@ def train_and_evaluate(cfg, args, out: pathlib.Path) -> dict:
     the same number of tasks, is reused (so a reproduce that stopped goes on where it was); any
     other existing folder is an error unless --overwrite replaces it."""
     import gacl_jax as gj
-    from gacl_jax import experiment
+    from gacl_jax import evaluation, experiment
 
     env, method = cfg.env, cfg.method
     folder = out / env / method
@@ -105,9 +105,7 @@ def train_and_evaluate(cfg, args, out: pathlib.Path) -> dict:
     result = experiment.run(cfg, folder, seeds=args.seeds, chunk=max(1, cfg.num_outer_steps // 4),
                             checkpoint_every=4)
     report = gj.evaluate(cfg, result["state"], jax.random.PRNGKey(1), num_tasks=num_tasks)
-    (folder / EVALUATION_FILE).write_text(json.dumps(
-        {k: v for k, v in report.items() if k != "per_seed"}
-        | {"per_seed": {k: v.tolist() for k, v in report["per_seed"].items()}}, indent=2))
+    (folder / EVALUATION_FILE).write_text(json.dumps(evaluation.json_report(report), indent=2))
     return {"cfg": cfg, "evaluation": report, "metrics": experiment.read_metrics(folder / experiment.METRICS_FILE),
             "folder": folder}
 

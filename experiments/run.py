@@ -126,8 +126,7 @@ def train_and_evaluate(args) -> int:
               f"--resume {out} finishes the run")
     elif not args.no_eval:
         report = gj.evaluate(cfg, result["state"], jax.random.PRNGKey(args.seed + 1), num_tasks=args.eval_tasks)
-        record = {k: v for k, v in report.items() if k != "per_seed"}
-        record["per_seed"] = {k: v.tolist() for k, v in report["per_seed"].items()}
+        record = evaluation.json_report(report)
         sweep = result["sweep"]
         seeds = f"{args.seeds} seeds, mean ± std over seeds" if args.seeds > 1 else "1 seed"
         title = f"held-out evaluation ({report['num_tasks']} tasks, {seeds})"

@@ -260,6 +260,11 @@ def report(per_seed: dict, num_tasks: int, resamples: int = 2000) -> dict:
     return out
 
 
+def json_report(report: dict) -> dict:
+    """`report` as json.dumps takes it: its per-seed arrays as lists (the rest is plain floats)."""
+    return {**report, "per_seed": {k: np.asarray(v).tolist() for k, v in report["per_seed"].items()}}
+
+
 def format_report(report: dict, metrics: tuple[str, ...], seeds: int) -> str:
     """`report` (of `seeds` seeds) as an aligned text table, one metric a line: `metrics` (a
     domain's `DomainSpec.metrics`) first, then the report's other fields; the mean over seeds
