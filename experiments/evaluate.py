@@ -86,9 +86,9 @@ def difficulty_figure(blocks: list[tuple[str, dict[str, list[dict]]]], path: str
     """Success against the difficulty group, one panel per task set, one line per policy: the
     mean over seeds with its 95 % bootstrap interval; x is each group's median rank (0 = easiest
     task, 1 = hardest), labelled with its difficulty range."""
-    from gacl_jax import viz  # noqa: F401  (selects matplotlib's Agg backend)
-    import matplotlib.pyplot as plt
+    from gacl_jax import viz
 
+    plt = viz.plt
     fig, axes = plt.subplots(1, len(blocks), figsize=(8.5 * len(blocks), 4.2), squeeze=False)
     for ax, (caption, groups) in zip(axes[0], blocks):
         first = next(iter(groups.values()))

@@ -30,10 +30,9 @@ def spikes(metrics: dict, threshold: float, after: int, drop: float) -> dict:
     success larger than `drop`), unrecovered (drops whose seed ended more than `drop` below its
     success at the spike) and largest_fall (over all spikes; 0 without any)."""
     seeds = np.asarray(metrics["seed"]).astype(int)
-    steps = np.asarray(metrics["step"])
     out = {"updates": 0, "spikes": 0, "drops": 0, "unrecovered": 0, "largest_fall": 0.0}
     for seed in np.unique(seeds):
-        rows = np.where(seeds == seed)[0][np.argsort(steps[seeds == seed], kind="stable")]
+        rows = seeds == seed  # a run's metrics are written in step order
         kl = np.asarray(metrics["student/approx_kl"], float)[rows]
         success = np.asarray(metrics["student/success"], float)[rows]
         out["updates"] += kl.size
