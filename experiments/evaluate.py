@@ -105,8 +105,7 @@ def difficulty_figure(blocks: list[tuple[str, dict[str, list[dict]]]], path: str
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8, loc="center left", bbox_to_anchor=(1.01, 0.5))  # beside the lines, not on them
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    viz.save_figure(fig, path)
 
 
 @cli.entry_point

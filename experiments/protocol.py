@@ -357,9 +357,9 @@ def figure(panels: list, path: pathlib.Path) -> None:
     """One row per (env, T_real, table), one column per test set: each row's methods' success per
     seed (dots) with the mean and its 95 % bootstrap interval (bar). The x range spans at least
     0.05, so that a spread of a few tenths of a point does not fill a panel."""
-    from gacl_jax import viz  # noqa: F401  (selects matplotlib's Agg backend)
-    import matplotlib.pyplot as plt
+    from gacl_jax import viz
 
+    plt = viz.plt
     columns = max(len(rows[0][3]) for _, rows in panels)
     height = sum(0.32 * len(rows) + 1.0 for _, rows in panels)
     fig, axes = plt.subplots(len(panels), columns, figsize=(2.0 + 2.8 * columns, height), squeeze=False,
@@ -392,8 +392,7 @@ def figure(panels: list, path: pathlib.Path) -> None:
         for ax in row_axes[len(rows[0][3]):]:
             ax.axis("off")
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    viz.save_figure(fig, path)
 
 
 def tables(args) -> int:

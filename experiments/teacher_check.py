@@ -171,8 +171,7 @@ def plot(path: pathlib.Path, curves: dict) -> None:
     axes[3].set_yscale("log")
     axes[0].legend(fontsize=7)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    viz.plt.close(fig)
+    viz.save_figure(fig, path, dpi=110)
 
 
 @cli.entry_point

@@ -81,8 +81,7 @@ def figure(m: dict, path: pathlib.Path, title: str) -> None:
     axes[2].legend(fontsize=8)
     fig.suptitle(title)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    viz.save_figure(fig, path, dpi=110)
 
 
 COMPARED = (("difficulty_teacher", "difficulty of the teacher's tasks"),
@@ -102,8 +101,7 @@ def compare_figure(runs: dict, path: pathlib.Path) -> None:
         ax.set_xlabel("outer step")
     axes[0].legend(fontsize=8)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    viz.save_figure(fig, path, dpi=110)
 
 
 def _load(run: pathlib.Path) -> dict:

@@ -29,6 +29,32 @@ def smooth(y: np.ndarray, window: int) -> np.ndarray:
     return np.where(n > 0, (total[1:] - total[start]) / np.maximum(n, 1), np.nan)
 
 
+def save_figure(fig, path, dpi: int = 120) -> pathlib.Path:
+    """Save `fig` to `path` and close it. A PNG is stored with a palette of 256 colours (median
+    cut, no dithering; `palette_png`): matplotlib's line figures use few colours, so it looks
+    the same at about 40 % of the bytes, which matters because figures are committed beside the
+    data and the whole tree must travel to the device under its size limit. Other formats are
+    saved as matplotlib writes them."""
+    path = pathlib.Path(path)
+    fig.savefig(path, dpi=dpi)
+    plt.close(fig)
+    if path.suffix.lower() == ".png":
+        palette_png(path)
+    return path
+
+
+def palette_png(path) -> pathlib.Path:
+    """Rewrite the PNG at `path` in place with a 256-colour palette (what `save_figure` does)."""
+    from PIL import Image
+
+    path = pathlib.Path(path)
+    with Image.open(path) as image:
+        palette = image.convert("RGB").quantize(colors=256, method=Image.Quantize.MEDIANCUT,
+                                                dither=Image.Dither.NONE)
+    palette.save(path, "PNG", optimize=True)
+    return path
+
+
 def curve_panel(ax, curves: Mapping[str, tuple[np.ndarray, np.ndarray]], ylabel: str, window: int = 1) -> None:
     """One line per name: curves[name] = (x [n], y [seeds, n] or [n]); a band of +-1 std over seeds."""
     colours = plt.get_cmap("tab10").colors
@@ -57,10 +83,7 @@ def curves_figure(panels: Mapping[str, Mapping[str, tuple[np.ndarray, np.ndarray
         ax.set_xlabel(xlabel)
         ax.legend(fontsize=8, ncol=2, loc="upper center", bbox_to_anchor=(0.5, -0.14), frameon=False)
     fig.tight_layout()
-    path = pathlib.Path(path)
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)
 
 
 def snapshot_figure(snapshots: Sequence[tuple[str, dict]], path, draw_task: Callable) -> pathlib.Path:
@@ -75,10 +98,7 @@ def snapshot_figure(snapshots: Sequence[tuple[str, dict]], path, draw_task: Call
         ax = draw_task(fig, (1, n, i + 1), {name: np.asarray(x)[0] for name, x in task.items()})
         ax.set_title(label, fontsize=9)
     fig.tight_layout()
-    path = pathlib.Path(path)
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)
 
 
 def save_video(frames: np.ndarray, path, fps: int = 10) -> pathlib.Path:
