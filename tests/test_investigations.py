@@ -5,6 +5,7 @@ import subprocess
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -197,3 +198,37 @@ def test_benchmark_variant_patches_still_apply_to_the_tree(patch):
     path = scripts.ROOT / FOLDER / "patches" / patch
     result = subprocess.run(["git", "apply", "--check", str(path)], cwd=scripts.ROOT, capture_output=True, text=True)
     assert result.returncode == 0, result.stdout + result.stderr
+
+
+@settings(max_examples=100, deadline=None)
+@given(st.lists(st.floats(0, 1), min_size=1, max_size=12), st.lists(st.floats(0, 1), min_size=1, max_size=12),
+       st.floats(0.0, 0.3))
+def test_carved_maps_pairs_are_within_tolerance_and_take_each_natural_map_once(carved, natural, tolerance):
+    """Every pair is within the tolerance, no natural map serves twice, and a carved map is left
+    unpaired only when no free natural map was within the tolerance at its turn."""
+    tool = scripts.load("carved_maps", FOLDER)
+    carved, natural = np.asarray(carved), np.asarray(natural)
+    i, j = tool.matched_by_difficulty(carved, natural, tolerance)
+    assert len(set(j)) == len(j) == len(i) and len(set(i)) == len(i)
+    assert np.all(np.abs(carved[i] - natural[j]) <= tolerance)
+    taken = set()
+    for k in np.argsort(carved):
+        if k in set(i):
+            taken.add(int(j[list(i).index(k)]))
+        else:
+            free = [m for m in range(len(natural)) if m not in taken]
+            assert all(abs(natural[m] - carved[k]) > tolerance for m in free)
+
+
+def test_carved_maps_writes_solvable_carved_maps_matched_in_difficulty(tmp_path):
+    """The carved set: maps the repair carved, all solvable now; the natural set: generated maps
+    whose D_nav matches them pair by pair."""
+    from gacl_jax.tasks import barn
+
+    tool = scripts.load("carved_maps", FOLDER)
+    assert tool.main(["--n", "6", "--pool", "60", "--tolerance", "0.05", "--out", str(tmp_path)]) == 0
+    carved, natural = (np.load(tmp_path / f"{name}.npz")["grids"] for name in ("carved", "natural"))
+    assert 0 < len(carved) == len(natural) <= 6
+    d_nav = jax.vmap(lambda g: barn.difficulty(g)["D_nav"])
+    assert np.all(np.abs(np.asarray(d_nav(jnp.asarray(carved))) - np.asarray(d_nav(jnp.asarray(natural)))) <= 0.05)
+    assert bool(jnp.all(jax.vmap(barn.is_solvable)(jnp.asarray(carved))))
