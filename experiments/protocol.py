@@ -151,6 +151,9 @@ INVESTIGATIONS = (
                   "does less grounding win back what grounding costs GACL on 50 maps?"),
     Investigation("eps0", "nav", "barn250", "gacl", ("curriculum.epsilon=0.0",),
                   "with all 250 maps to ground in, does grounding still cost GACL?"),
+    Investigation("nocarve", "nav", "barn250", "gacl", ("vae.unsolvable=reference",),
+                  "with unsolvable decodes replaced by reference tasks instead of carved (carved maps cost trained "
+                  "students about 13 points at the same D_nav), where does GACL's teacher go, and does GACL gain?"),
 )
 
 

@@ -252,6 +252,43 @@ def test_repair_makes_any_map_solvable(seed, density):
     assert (out <= fixed).all()
 
 
+_to_tasks = jax.jit(nav.tasks_from_grids, static_argnums=0, static_argnames="carve")
+
+
+@settings(max_examples=5, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(seed=st.integers(0, 2 ** 31 - 1))
+def test_unsolvable_maps_become_reference_tasks_without_carving(reference, seed):
+    """vae.unsolvable = "reference" (carve=False): a map no robot can cross becomes one of the
+    reference tasks, whole, and is never carved; a solvable one is kept as carving would keep it.
+    With carving the same map stays the decoded one, carved."""
+    rng = np.random.default_rng(seed)
+    grids = (rng.random((6, 30, 30)) < rng.choice([0.1, 0.6], (6, 1, 1))).astype(np.uint8)
+    fixed = np.asarray(nav.clear_start_goal(jnp.asarray(grids), RADIUS))
+    unsolvable = np.array([not np_solvable(g) for g in fixed])
+    key = jax.random.key(seed)
+    tasks, stats = _to_tasks(RADIUS, jnp.asarray(grids), reference, key, carve=False)
+    carved, carved_stats = _to_tasks(RADIUS, jnp.asarray(grids), reference, key, carve=True)
+    out, real = np.asarray(tasks.grid), np.asarray(reference.grid)
+    assert not np.asarray(stats["repaired"]).any()
+    np.testing.assert_array_equal(np.asarray(stats["replaced"]), unsolvable)
+    np.testing.assert_array_equal(np.asarray(carved_stats["repaired"]), unsolvable)
+    assert not np.asarray(carved_stats["replaced"]).any()
+    for i in range(len(grids)):
+        if unsolvable[i]:
+            assert any(np.array_equal(out[i], r) for r in real), "a replaced map is a reference task"
+        else:
+            np.testing.assert_array_equal(out[i], fixed[i])
+            np.testing.assert_array_equal(np.asarray(carved.grid)[i], fixed[i])
+
+
+def test_vae_unsolvable_picks_the_codecs_repair():
+    for value, carve in (("carve", True), ("reference", False)):
+        cfg = gj.Config.preset("nav", "tiny", **{"vae.unsolvable": value})
+        assert domains.get("nav").codec(cfg).carve is carve
+    with pytest.raises(ValueError, match="vae.unsolvable"):
+        gj.Config.preset("nav", "tiny", **{"vae.unsolvable": "widen"})
+
+
 @settings(max_examples=5, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(seed=st.integers(0, 2 ** 31 - 1))
 def test_repair_keeps_real_maps(split, seed):

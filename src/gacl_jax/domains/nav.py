@@ -4,7 +4,8 @@ Task: `barn.NavTask` (grid uint8 [30, 30], 1 = obstacle; start, goal, reference 
 image is the grid itself, C = 1, with a Bernoulli likelihood (the decoder emits logits). A
 decoded map is thresholded (obstacle where p > vae.threshold), then repaired (`repair_grids`):
 walls set, start and goal areas cleared, an unsolvable map carved along the cheapest robot-wide
-path, and a map still unsolvable replaced by a reference task. Difficulty: `barn.difficulty`'s
+path (vae.unsolvable = "carve") or not (vae.unsolvable = "reference"), and a map still
+unsolvable replaced by a reference task. Difficulty: `barn.difficulty`'s
 D_nav.
 """
 from __future__ import annotations
@@ -32,11 +33,13 @@ _CLEAR_COST = 1000.0  # repair: cost of clearing one obstacle cell, in path step
 class NavCodec:
     """`domains.TaskCodec` of BARN maps. threshold: a decoded cell is an obstacle where its
     probability exceeds it; iou_loss_weight: weight (nats per map) of `soft_jaccard_loss` added
-    to the Bernoulli NLL in training."""
+    to the Bernoulli NLL in training; carve: an unsolvable decoded map is carved
+    (`tasks_from_grids`), else replaced by a reference task (vae.unsolvable)."""
 
     barn: barn.BarnConfig
     threshold: float
     iou_loss_weight: float
+    carve: bool = True
     name: str = "nav"
     shape: tuple[int, int] = (barn.GRID_SIZE, barn.GRID_SIZE)
     channels: int = 1
@@ -70,7 +73,8 @@ class NavCodec:
 
     def to_tasks(self, out, reference, key):
         obstacle = jax.nn.sigmoid(out[..., 0]) > self.threshold
-        return tasks_from_grids(self.barn.robot_radius_cells, obstacle.astype(jnp.uint8), reference, key)
+        return tasks_from_grids(self.barn.robot_radius_cells, obstacle.astype(jnp.uint8), reference, key,
+                                carve=self.carve)
 
     def random_images(self, key, n):
         return barn.random_grids(key, n).astype(jnp.float32)[..., None]
@@ -82,7 +86,7 @@ class NavCodec:
         """One obstacle logit per cell (obstacle where > 0), then `tasks_from_grids`' repair."""
         def write(action, key):
             grids = (action.reshape(-1, barn.GRID_SIZE, barn.GRID_SIZE) > 0).astype(jnp.uint8)
-            return tasks_from_grids(self.barn.robot_radius_cells, grids, reference, key)
+            return tasks_from_grids(self.barn.robot_radius_cells, grids, reference, key, carve=self.carve)
 
         return barn.GRID_SIZE * barn.GRID_SIZE, write
 
@@ -101,12 +105,13 @@ def soft_jaccard_loss(logits, target):
 # ---- repair -----------------------------------------------------------------------------------
 
 
-def tasks_from_grids(radius: int, grids, reference=None, key=None):
+def tasks_from_grids(radius: int, grids, reference=None, key=None, carve: bool = True):
     """Occupancy grids uint8 [n, 30, 30] -> (valid NavTask [n], stats) for a robot of `radius`
-    cells: `repair_grids`, then a map still unsolvable is replaced by a task of `reference`
-    drawn with `key` (or by the open field when no reference is given). stats: 'repaired',
-    'replaced' bool [n]. Jittable."""
-    grids, repaired, valid = repair_grids(grids, radius)
+    cells: `repair_grids` (with `carve` False, only walls and the start and goal areas), then a
+    map still unsolvable is replaced by a task of `reference` drawn with `key` (or by the open
+    field when no reference is given). stats: 'repaired' (carved), 'replaced' bool [n].
+    Jittable."""
+    grids, repaired, valid = repair_grids(grids, radius, carve)
     stats = {"repaired": repaired, "replaced": ~valid}
     if reference is None:
         open_field = clear_start_goal(jnp.zeros_like(grids[0]), radius)
@@ -118,14 +123,16 @@ def tasks_from_grids(radius: int, grids, reference=None, key=None):
     return tasks, stats
 
 
-def repair_grids(grids, radius: int):
+def repair_grids(grids, radius: int, carve: bool = True):
     """Make occupancy grids uint8 [n, 30, 30] valid where possible: walls set, start and goal
     areas cleared (`clear_start_goal`), then each map `barn.is_solvable` rejects carved
-    (`carve_cheapest_path`). Returns (grids [n, 30, 30], repaired bool [n]: it was carved,
-    valid bool [n]: solvable now). Jittable."""
+    (`carve_cheapest_path`), unless `carve` is False. Returns (grids [n, 30, 30], repaired bool
+    [n]: it was carved, valid bool [n]: solvable now). Jittable."""
     solvable_fn = jax.vmap(functools.partial(barn.is_solvable, robot_radius=radius))
     grids = clear_start_goal(grids, radius)
     solvable = solvable_fn(grids)
+    if not carve:
+        return grids, jnp.zeros_like(solvable), solvable
     carved = jax.vmap(carve_cheapest_path, in_axes=(0, None))(grids, radius)
     grids = jnp.where(solvable[:, None, None], grids, carved)
     return grids, ~solvable, solvable_fn(grids)
@@ -271,7 +278,8 @@ SPEC = domains.DomainSpec(
     default_reference=lambda cfg, key, n: barn.generate(key, n, cfg.barn),
     check_reference=check_reference,
     difficulty=lambda cfg, tasks: jax.vmap(lambda g: barn.difficulty(g)["D_nav"])(tasks.grid),
-    codec=lambda cfg: NavCodec(cfg.barn, cfg.vae.threshold, cfg.vae.iou_loss_weight),
+    codec=lambda cfg: NavCodec(cfg.barn, cfg.vae.threshold, cfg.vae.iou_loss_weight,
+                               carve=cfg.vae.unsolvable == "carve"),
     metrics=METRICS,
     check_config=check_config,
     draw_task=draw_task,

@@ -16,7 +16,7 @@ import hashlib
 import json
 import pathlib
 import warnings
-from typing import Any
+from typing import Any, ClassVar
 
 import distrax
 import flax.linen as nn
@@ -28,6 +28,7 @@ import optax
 from gacl_jax import validation as v
 
 DATA = ("auto", "reference", "random", "reference+generator")
+UNSOLVABLE = ("carve", "reference")  # VAEConfig.unsolvable
 REPLACED_SHARE_LIMIT = 0.2  # replaced_share_warning warns above this share of decodes
 _CHECKPOINT_FORMAT = "gacl_jax.task_vae/1"
 
@@ -56,6 +57,11 @@ class VAEConfig:
     extra_tasks: how many random levels or generator tasks "random" and "reference+generator"
       add (unused by "reference").
     threshold: nav: a decoded cell is an obstacle where its probability exceeds this.
+    unsolvable: nav: what becomes of a decoded map that no robot can cross. "carve" (default):
+      clear a corridor one robot wide along its cheapest path (`domains.nav.repair_grids`);
+      "reference": replace it with a reference task drawn at random. Carved maps are harder
+      for a trained robot than their D_nav says (RESULTS.md, session 22), and a teacher can
+      learn to write them; "reference" keeps every task a map the generator could have made.
     iou_loss_weight: nav: weight (nats per map) of a soft-Jaccard loss added to the Bernoulli
       NLL (0: off).
     log_every: steps between progress lines of a verbose `train_vae` (and the size of its jitted
@@ -76,11 +82,16 @@ class VAEConfig:
     data: str = "auto"
     extra_tasks: int = 20_000
     threshold: float = 0.3
+    unsolvable: str = "carve"
     log_every: int = 1_000
     floor_scale: float = 0.5
     ceiling_scale: float = 1.0
     height_noise_std: float = 0.05
     iou_loss_weight: float = 0.0
+
+    # Fields added since runs were first saved: name -> the value every run before it ran with
+    # (Config.from_dict fills it into an older config.json; see config.upgrade_fields).
+    ADDED: ClassVar[dict[str, Any]] = {"unsolvable": "carve"}
 
     def __post_init__(self):
         v.positive("vae.latent_dim", self.latent_dim, integer=True)
@@ -102,6 +113,7 @@ class VAEConfig:
                   f"must be > 0 with vae.data = {self.data!r} (the number of tasks it trains on)")
         v.require(isinstance(self.threshold, float) and 0.0 < self.threshold < 1.0, "vae.threshold",
                   f"must be a float in (0, 1), got {self.threshold!r}")
+        v.one_of("vae.unsolvable", self.unsolvable, UNSOLVABLE)
         v.non_negative("vae.iou_loss_weight", self.iou_loss_weight)
         v.positive("vae.log_every", self.log_every, integer=True)
         v.positive("vae.floor_scale", self.floor_scale)
