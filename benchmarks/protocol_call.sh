@@ -14,7 +14,8 @@
 # PROTOCOL_MINUTES (default 6.5) bounds each run's training; PROTOCOL_SEEDS overrides the seeds;
 # PROTOCOL_SMOKE=1 runs the tiny preset (a check of the call on a CPU, no result).
 # What comes back in $OUT, per run: <env>_<reference>_<budget>_<method>.log and .tar.gz; unpack
-# the archive in the repo root (tar xzf NAME.tar.gz): a finished run's config.json, metrics.csv.gz,
+# the archive in the repo root (tar xzf NAME.tar.gz): a finished run's config.json, metrics.csv.gz
+# (`protocol.py archive-metrics`: gzip, 5 significant digits),
 # evaluation.json and log go to benchmarks/data/protocol/<run>/ and, for Tables I-II (protocol.py keeps_students), its kept
 # students to benchmarks/data/policies/<env>-<reference>-<budget>-<method>/; an unfinished run comes back
 # whole under runs/protocol/<run>/ (its checkpoint), to carry into the next call, which resumes it;
@@ -37,7 +38,7 @@ for run in "$@"; do
   if [ -f $folder/evaluation.json ]; then
     data=benchmarks/data/protocol/$env/$reference/$budget/$run_name
     mkdir -p $data
-    cp $folder/config.json $folder/evaluation.json $data/ && gzip -9nc $folder/metrics.csv > $data/metrics.csv.gz
+    cp $folder/config.json $folder/evaluation.json $data/ && python3 experiments/protocol.py archive-metrics $folder/metrics.csv $data/metrics.csv.gz
     cp $folder/calls.log $data/train.log
     kept=()
     if [ -d $folder/kept ]; then  # protocol.py keeps_students: Tables I and II at equal student steps

@@ -504,6 +504,47 @@ def test_metrics_read_the_same_from_csv_and_gzip_and_find_metrics_prefers_the_li
         experiment.find_metrics(tmp_path)
 
 
+@settings(max_examples=40, deadline=None)
+@given(st.lists(st.tuples(st.integers(-2 ** 40, 2 ** 40),
+                          st.one_of(st.floats(-1e9, 1e9), st.sampled_from([float("nan"), float("inf")])),
+                          st.floats(-1e-3, 1e-3)), min_size=1, max_size=20))
+def test_archived_metrics_keep_integers_whole_and_five_significant_digits(tmp_path_factory, rows):
+    """experiment.archive_metrics: integral values (steps, env step counts) come back exactly,
+    NaN and inf as they were, every other value within half a unit of its fifth significant
+    digit (relative 5e-5); the header is kept, and the same metrics give the same bytes."""
+    folder = tmp_path_factory.mktemp("archive")
+    source = folder / experiment.METRICS_FILE
+    with open(source, "w", newline="") as f:
+        writer = csv.writer(f, lineterminator="\n")
+        writer.writerow(["step", "student/return", "student/approx_kl"])
+        writer.writerows([[f"{float(a)!r}", repr(float(np.float32(b))), repr(float(np.float32(c)))]
+                          for a, b, c in rows])
+    want = experiment.read_metrics(source)
+    dest = experiment.archive_metrics(source, folder / experiment.METRICS_ARCHIVE)
+    got = experiment.read_metrics(dest)
+    assert list(got) == list(want)
+    np.testing.assert_array_equal(got["step"], want["step"])
+    for name in ("student/return", "student/approx_kl"):
+        a, b = got[name], want[name]
+        np.testing.assert_array_equal(np.isnan(a), np.isnan(b))
+        finite = np.isfinite(b)
+        np.testing.assert_array_equal(a[~finite & ~np.isnan(b)], b[~finite & ~np.isnan(b)])
+        assert np.all(np.abs(a[finite] - b[finite]) <= 5e-5 * np.abs(b[finite]) + 1e-300)
+    again = experiment.archive_metrics(dest, folder / "again.csv.gz")  # from its own gzip: the same bytes
+    assert again.read_bytes() == dest.read_bytes()
+
+
+def test_archive_metrics_names_a_line_that_is_not_metrics(tmp_path, capsys):
+    source = tmp_path / experiment.METRICS_FILE
+    source.write_text("step,student/return\n1,0.5\n2,oops\n")
+    protocol = scripts.load("protocol")
+    with pytest.raises(SystemExit, match="line 3 holds a cell that is not a number"):
+        protocol.main(["archive-metrics", str(source), str(tmp_path / "m.csv.gz")])
+    with pytest.raises(SystemExit, match="is not a file"):
+        protocol.main(["archive-metrics", str(tmp_path / "none.csv"), str(tmp_path / "m.csv.gz")])
+    assert not (tmp_path / "m.csv.gz").exists()
+
+
 def test_teacher_curves_reads_a_committed_protocol_run(tmp_path, capsys):
     """The committed barn250 GACL run (metrics.csv.gz): the summary says what RESULTS.md reports of
     its teacher (entropy falls, the mean latent grows, its tasks get harder), and the figure is drawn."""

@@ -52,7 +52,8 @@ from gacl_jax.validation import GaclError, positive, require
 
 CONFIG_FILE = "config.json"
 METRICS_FILE = "metrics.csv"
-METRICS_ARCHIVE = "metrics.csv.gz"  # a finished run's metrics.csv gzipped, as benchmarks/data keeps them (a fifth of the bytes)
+METRICS_ARCHIVE = "metrics.csv.gz"  # a finished run's metrics.csv gzipped, as benchmarks/data keeps them (`archive_metrics`)
+ARCHIVE_DIGITS = 5  # significant digits of an archived metric (`archive_metrics`)
 CHECKPOINT_DIR = "checkpoints"
 SNAPSHOT_DIR = "snapshots"
 POLICY_DIR = "policy"
@@ -614,6 +615,35 @@ def _truncate_metrics(path: pathlib.Path, step: int) -> None:
         if row_step <= step:
             kept.append(line)
     checkpoint.write_atomic(path, b"".join(kept))
+
+
+def archive_metrics(source: str | pathlib.Path, dest: str | pathlib.Path, digits: int = ARCHIVE_DIGITS) -> pathlib.Path:
+    """Write metrics.csv `source` (or its gzip, a path ending in .gz) to `dest` as a gzip whose
+    values keep `digits` significant digits: an integral value (step, seed, env step counts,
+    episodes) is written whole, NaN and inf as they were, any other as `%.{digits}g`. What
+    benchmarks/data commits for every run: the tree travels to the device under a size limit,
+    and a run's metrics at five digits take 70 % of the bytes of float32's shortest repr (seven
+    to nine digits), with every curve and statistic the analysis tools draw unchanged at the
+    precision they print. The header and row order are kept; `dest` is written atomically (a
+    fixed gzip mtime, so the same metrics give the same bytes). ValueError naming the line for
+    a cell that is not a number."""
+    source, dest = pathlib.Path(source), pathlib.Path(dest)
+    with (gzip.open if source.suffix == ".gz" else open)(source, "rt", newline="") as f:
+        rows = list(csv.reader(f))
+    if not rows:
+        raise ValueError(f"{source}: empty, not a metrics.csv")
+    out = io.StringIO()
+    writer = csv.writer(out, lineterminator="\n")
+    writer.writerow(rows[0])
+    for line, row in enumerate(rows[1:], start=2):
+        try:
+            values = [float(cell) for cell in row]
+        except ValueError:
+            raise ValueError(f"{source}: line {line} holds a cell that is not a number: {row[:6]!r}") from None
+        writer.writerow([cell if not np.isfinite(x) else str(int(x)) if x.is_integer() and abs(x) < 2 ** 53
+                         else f"{x:.{digits}g}" for cell, x in zip(row, values)])
+    checkpoint.write_atomic(dest, gzip.compress(out.getvalue().encode(), compresslevel=9, mtime=0))
+    return dest
 
 
 def find_metrics(folder: str | pathlib.Path) -> pathlib.Path:
