@@ -622,9 +622,9 @@ def archive_metrics(source: str | pathlib.Path, dest: str | pathlib.Path, digits
     values keep `digits` significant digits: an integral value (step, seed, env step counts,
     episodes) is written whole, NaN and inf as they were, any other as `%.{digits}g`. What
     benchmarks/data commits for every run: the tree travels to the device under a size limit,
-    and a run's metrics at five digits take 70 % of the bytes of float32's shortest repr (seven
-    to nine digits), with every curve and statistic the analysis tools draw unchanged at the
-    precision they print. The header and row order are kept; `dest` is written atomically (a
+    and five digits take fewer bytes than float32's shortest repr (up to nine) while every
+    curve and statistic the analysis tools draw stays the same at the precision they print
+    (RESULTS.md, session 22). The header and row order are kept; `dest` is written atomically (a
     fixed gzip mtime, so the same metrics give the same bytes). ValueError naming the line for
     a cell that is not a number."""
     source, dest = pathlib.Path(source), pathlib.Path(dest)

@@ -32,9 +32,9 @@ def smooth(y: np.ndarray, window: int) -> np.ndarray:
 def save_figure(fig, path, dpi: int = 120) -> pathlib.Path:
     """Save `fig` to `path` and close it. A PNG is stored with a palette of 256 colours (median
     cut, no dithering; `palette_png`): matplotlib's line figures use few colours, so it looks
-    the same at about 40 % of the bytes, which matters because figures are committed beside the
-    data and the whole tree must travel to the device under its size limit. Other formats are
-    saved as matplotlib writes them."""
+    the same in fewer bytes, which matters because figures are committed beside the data and
+    the whole tree must travel to the device under its size limit (RESULTS.md, session 22).
+    Other formats are saved as matplotlib writes them."""
     path = pathlib.Path(path)
     fig.savefig(path, dpi=dpi)
     plt.close(fig)
