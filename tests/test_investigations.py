@@ -201,34 +201,38 @@ def test_benchmark_variant_patches_still_apply_to_the_tree(patch):
 
 
 @settings(max_examples=100, deadline=None)
-@given(st.lists(st.floats(0, 1), min_size=1, max_size=12), st.lists(st.floats(0, 1), min_size=1, max_size=12),
-       st.floats(0.0, 0.3))
-def test_carved_maps_pairs_are_within_tolerance_and_take_each_natural_map_once(carved, natural, tolerance):
-    """Every pair is within the tolerance, no natural map serves twice, and a carved map is left
-    unpaired only when no free natural map was within the tolerance at its turn."""
+@given(st.integers(1, 2), st.lists(st.tuples(st.floats(0, 1), st.floats(0, 1)), min_size=1, max_size=12),
+       st.lists(st.tuples(st.floats(0, 1), st.floats(0, 1)), min_size=1, max_size=12),
+       st.floats(0.0, 0.3), st.floats(0.01, 0.3))
+def test_carved_maps_pairs_are_within_tolerance_and_take_each_natural_map_once(columns, carved, natural, tol0, tol1):
+    """Every pair is within the tolerance of every column, no natural map serves twice, and a
+    carved map is left unpaired only when no free natural map was within them at its turn."""
     tool = scripts.load("carved_maps", FOLDER)
-    carved, natural = np.asarray(carved), np.asarray(natural)
-    i, j = tool.matched_by_difficulty(carved, natural, tolerance)
+    carved, natural = np.asarray(carved)[:, :columns], np.asarray(natural)[:, :columns]
+    tolerances = np.array([tol0, tol1])[:columns]
+    i, j = tool.matched(carved, natural, tolerances)
     assert len(set(j)) == len(j) == len(i) and len(set(i)) == len(i)
-    assert np.all(np.abs(carved[i] - natural[j]) <= tolerance)
+    assert np.all(np.abs(carved[i] - natural[j]) <= tolerances + 1e-12)
     taken = set()
-    for k in np.argsort(carved):
+    for k in np.argsort(carved[:, 0], kind="stable"):
         if k in set(i):
             taken.add(int(j[list(i).index(k)]))
         else:
             free = [m for m in range(len(natural)) if m not in taken]
-            assert all(abs(natural[m] - carved[k]) > tolerance for m in free)
+            assert all(np.any(np.abs(natural[m] - carved[k]) > tolerances + 1e-12) for m in free)
 
 
 def test_carved_maps_writes_solvable_carved_maps_matched_in_difficulty(tmp_path):
     """The carved set: maps the repair carved, all solvable now; the natural set: generated maps
-    whose D_nav matches them pair by pair."""
+    whose D_nav and obstacle share match them pair by pair."""
     from gacl_jax.tasks import barn
 
     tool = scripts.load("carved_maps", FOLDER)
-    assert tool.main(["--n", "6", "--pool", "60", "--tolerance", "0.05", "--out", str(tmp_path)]) == 0
+    assert tool.main(["--n", "6", "--pool", "60", "--tolerance", "0.05", "--density-tolerance", "0.05",
+                      "--out", str(tmp_path)]) == 0
     carved, natural = (np.load(tmp_path / f"{name}.npz")["grids"] for name in ("carved", "natural"))
     assert 0 < len(carved) == len(natural) <= 6
     d_nav = jax.vmap(lambda g: barn.difficulty(g)["D_nav"])
     assert np.all(np.abs(np.asarray(d_nav(jnp.asarray(carved))) - np.asarray(d_nav(jnp.asarray(natural)))) <= 0.05)
     assert bool(jnp.all(jax.vmap(barn.is_solvable)(jnp.asarray(carved))))
+    assert np.all(np.abs(carved[:, 1:-1].mean((1, 2)) - natural[:, 1:-1].mean((1, 2))) <= 0.05 + 1e-9)

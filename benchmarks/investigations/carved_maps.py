@@ -14,7 +14,9 @@ cheapest path): the carved set. The natural set is `barn.generate`'s maps (what 
 maps are), matched to the carved ones by D_nav (`barn.difficulty`): each carved map gets the
 natural map nearest in D_nav, without replacement, and a pair further apart than `--tolerance`
 is dropped. So the two sets have the same difficulty, and a gap in success between them is what
-carving does beyond what D_nav measures. Writes both as BARN-format .npz files (`grids`) and
+carving does beyond what D_nav measures. Carved maps are denser at the same D_nav; with
+`--density-tolerance` the pairs match in obstacle share (the rows between the walls) too, which
+leaves the carved corridor itself. Writes both as BARN-format .npz files (`grids`) and
 prints their D_nav and obstacle share.
 """
 from __future__ import annotations
@@ -45,15 +47,19 @@ def candidates(key: jax.Array, n: int, config: barn.BarnConfig = barn.BarnConfig
     return np.asarray(barn._unpack(rows).astype(jnp.uint8))
 
 
-def matched_by_difficulty(carved_d: np.ndarray, natural_d: np.ndarray, tolerance: float):
-    """Indices (carved, natural) of pairs with |D_nav difference| <= tolerance: each carved map
-    in turn takes the nearest natural map not yet taken."""
-    free = np.ones(len(natural_d), bool)
+def matched(carved: np.ndarray, natural: np.ndarray, tolerances) -> tuple[np.ndarray, np.ndarray]:
+    """Indices (carved, natural) of pairs that differ by at most tolerances[k] in every column k
+    of carved [n, K] and natural [m, K] (D_nav, and optionally the obstacle share): each carved
+    map in turn (by its first column) takes the free natural map nearest in the largest of its
+    tolerance-scaled differences."""
+    tolerances = np.asarray(tolerances, float)
+    free = np.ones(len(natural), bool)
     pairs = []
-    for i in np.argsort(carved_d):
-        gap = np.where(free, np.abs(natural_d - carved_d[i]), np.inf)
+    for i in np.argsort(carved[:, 0], kind="stable"):
+        gap = np.max(np.abs(natural - carved[i]) / np.maximum(tolerances, 1e-12), axis=1)
+        gap = np.where(free, gap, np.inf)
         j = int(np.argmin(gap))
-        if gap[j] <= tolerance:
+        if gap[j] <= 1.0:
             free[j] = False
             pairs.append((i, j))
     return np.array([i for i, _ in pairs], int), np.array([j for _, j in pairs], int)
@@ -64,6 +70,8 @@ def main(argv=None) -> int:
     p.add_argument("--n", type=cli.positive_int, default=300, help="carved candidates to draw and match")
     p.add_argument("--pool", type=cli.positive_int, default=3000, help="natural maps to match from")
     p.add_argument("--tolerance", type=float, default=0.01, help="largest D_nav gap of a matched pair")
+    p.add_argument("--density-tolerance", type=float, default=None,
+                   help="also match the obstacle share within this (carved maps are denser at the same D_nav)")
     p.add_argument("--seed", type=int, default=2212)
     p.add_argument("--out", required=True, help="folder for natural.npz and carved.npz")
     args = p.parse_args(argv)
@@ -81,8 +89,14 @@ def main(argv=None) -> int:
     natural = np.asarray(barn.generate(k_natural, args.pool, return_grids=True))
     d_nav = jax.jit(jax.vmap(lambda g: barn.difficulty(g)["D_nav"]))
     carved_d, natural_d = np.asarray(d_nav(jnp.asarray(carved))), np.asarray(d_nav(jnp.asarray(natural)))
-    i, j = matched_by_difficulty(carved_d, natural_d, args.tolerance)
-    print(f"{len(i)} of {args.n} carved maps matched within D_nav {args.tolerance} among {args.pool} natural ones")
+    keys, tolerances = [(carved_d, natural_d)], [args.tolerance]
+    if args.density_tolerance is not None:
+        keys.append((carved[:, 1:-1].mean((1, 2)), natural[:, 1:-1].mean((1, 2))))
+        tolerances.append(args.density_tolerance)
+    i, j = matched(np.stack([c for c, _ in keys], 1), np.stack([n for _, n in keys], 1), tolerances)
+    print(f"{len(i)} of {args.n} carved maps matched within D_nav {args.tolerance}"
+          + (f" and obstacle share {args.density_tolerance}" if args.density_tolerance is not None else "")
+          + f" among {args.pool} natural ones")
     for name, grids, d in (("carved", carved[i], carved_d[i]), ("natural", natural[j], natural_d[j])):
         np.savez_compressed(out / f"{name}.npz", grids=grids)
         print(f"{name:8s} {len(grids)} maps in {out / (name + '.npz')}: D_nav mean {d.mean():.3f}, "
