@@ -628,7 +628,7 @@ def archive_metrics(source: str | pathlib.Path, dest: str | pathlib.Path, digits
     fixed gzip mtime, so the same metrics give the same bytes). ValueError naming the line for
     a cell that is not a number."""
     source, dest = pathlib.Path(source), pathlib.Path(dest)
-    with (gzip.open if source.suffix == ".gz" else open)(source, "rt", newline="") as f:
+    with _open_metrics(source) as f:
         rows = list(csv.reader(f))
     if not rows:
         raise ValueError(f"{source}: empty, not a metrics.csv")
@@ -656,9 +656,14 @@ def find_metrics(folder: str | pathlib.Path) -> pathlib.Path:
                             "or a run with no outer step yet")
 
 
+def _open_metrics(path: str | pathlib.Path):
+    """metrics.csv, or its gzip (a path ending in .gz), opened as text for csv.reader."""
+    return (gzip.open if str(path).endswith(".gz") else open)(path, "rt", newline="")
+
+
 def read_metrics(path: str | pathlib.Path) -> dict[str, np.ndarray]:
     """metrics.csv (or its gzip, a path ending in .gz) -> {column: array [rows]}."""
-    with (gzip.open if str(path).endswith(".gz") else open)(path, "rt") as f:
+    with _open_metrics(path) as f:
         rows = list(csv.reader(f))
     header, body = rows[0], np.array(rows[1:], dtype=float)
     return {h: body[:, i] for i, h in enumerate(header)}
