@@ -640,10 +640,17 @@ def archive_metrics(source: str | pathlib.Path, dest: str | pathlib.Path, digits
             values = [float(cell) for cell in row]
         except ValueError:
             raise ValueError(f"{source}: line {line} holds a cell that is not a number: {row[:6]!r}") from None
-        writer.writerow([cell if not np.isfinite(x) else str(int(x)) if x.is_integer() and abs(x) < 2 ** 53
-                         else f"{x:.{digits}g}" for cell, x in zip(row, values)])
+        writer.writerow([cell if not np.isfinite(x) else _archived(x, digits) for cell, x in zip(row, values)])
     checkpoint.write_atomic(dest, gzip.compress(out.getvalue().encode(), compresslevel=9, mtime=0))
     return dest
+
+
+def _archived(x: float, digits: int) -> str:
+    """Finite `x` as `archive_metrics` writes it: rounded to `digits` significant digits unless
+    integral, then written whole when the rounded value is integral. Rounding first makes
+    archiving its own output change nothing (1.2346e+08, read back, is integral)."""
+    value = x if x.is_integer() else float(f"{x:.{digits}g}")
+    return str(int(value)) if value.is_integer() and abs(value) < 2 ** 53 else f"{value:.{digits}g}"
 
 
 def find_metrics(folder: str | pathlib.Path) -> pathlib.Path:
